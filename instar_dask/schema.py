@@ -115,12 +115,14 @@ FLIGHT_VARS: tuple[VarSpec, ...] = (
     _v("density", ("time",), "kg m-3", "true freestream density", group="truth"),
     _v("pressure", ("time",), "Pa", "true freestream pressure", group="truth"),
     _v("temperature", ("time",), "K", "true freestream temperature", group="truth"),
-    _v("ca", ("time",), "1", "true axial force coefficient", group="truth"),
+    _v("ca", ("time",), "1", "true axial force coefficient (NaN in powered descent, where no aerodynamic model applies)", group="truth", finite=False),
     _v("truth_mass", ("time",), "kg", "true vehicle mass", group="truth"),
     _v("sensed_acceleration", ("time", "axis"), "m s-2", "true specific force at the IMU, vehicle frame", group="truth", frame="vehicle"),
     _v("initial_state", ("state",), "mixed", "true initial [position, velocity, Euler angles] at apriori_epoch", group="truth"),
     _v("imu_errors", ("imu_param",), "mixed", "true IMU error parameters [b_a, s_a, b_w, s_w, phi]", group="truth"),
     _v("transducer_errors", ("port", "transducer_param"), "mixed", "true MEADS transducer errors [a Pa, b 1, c Pa-1]", group="truth"),
+    _v("port_cp", ("port", "meads_sample"), "1", "true pressure coefficient at each port and MEADS time tag", group="truth"),
+    _v("gravity", ("time",), "m s-2", "point-mass gravity mu / r^2 along the truth (as the hydrostatic equation uses it)", group="truth"),
 )
 REQUIRED_ATTRS = {"/": ("imu_frame", "vehicle_frame", "format_version")}
 SPEC_BY_KEY = {(s.group, s.name): s for s in FLIGHT_VARS}

@@ -62,3 +62,50 @@ def minimal_flight(msl):
 
 
 DEG = math.pi / 180
+
+
+def _flight(tmp_path_factory, name, settings):
+    """Generate a synthetic flight once per session (or reuse $INSTAR_TEST_FLIGHTS/<name>)."""
+    import os
+    from pathlib import Path
+
+    from instar_dask.flight import write_flight
+    from instar_dask.synth.generator import generate
+
+    cache = os.environ.get("INSTAR_TEST_FLIGHTS")
+    root = Path(cache) if cache else tmp_path_factory.getbasetemp() / "flights"
+    root.mkdir(parents=True, exist_ok=True)
+    path = root / f"{name}.zarr"
+    if not path.exists():
+        write_flight(generate(settings, progress=False), path)
+    return path
+
+
+@pytest.fixture(scope="session")
+def synth_flight_path(tmp_path_factory):
+    """The default synthetic flight (seed 1, every error source on)."""
+    from instar_dask.synth.generator import SynthSettings
+
+    return _flight(tmp_path_factory, "seed1", SynthSettings(seed=1))
+
+
+@pytest.fixture(scope="session")
+def perfect_flight_path(tmp_path_factory):
+    """Seed 1 with perfect sensors (no IMU errors, noise or quantisation)."""
+    from instar_dask.synth.generator import SynthSettings
+
+    return _flight(tmp_path_factory, "seed1_perfect", SynthSettings(seed=1).perfect())
+
+
+@pytest.fixture(scope="session")
+def synth_flight(synth_flight_path):
+    from instar_dask.flight import load_flight
+
+    return load_flight(synth_flight_path)
+
+
+@pytest.fixture(scope="session")
+def perfect_flight(perfect_flight_path):
+    from instar_dask.flight import load_flight
+
+    return load_flight(perfect_flight_path)
