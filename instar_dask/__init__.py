@@ -21,6 +21,7 @@ _LAZY = {
     "new_flight": ("instar_dask.flight", "new_flight"),
     "load_msl": ("instar_dask.msl", "load_msl"),
     "validate": ("instar_dask.schema", "validate"),
+    "open_run": ("instar_dask.store", "open_run"),
 }
 
 __all__ = ["__version__", *_LAZY]

@@ -6,6 +6,7 @@ Exit codes: 0 success (or nothing to do), 1 internal failure, 2 bad input or usa
 
 from __future__ import annotations
 
+import contextlib
 import json
 import sys
 
@@ -19,9 +20,13 @@ EXIT_OK, EXIT_FAILURE, EXIT_BAD_INPUT, EXIT_LOCKED = 0, 1, 2, 75
 class _Group(click.Group):
     def invoke(self, ctx):
         from instar_dask.errors import InstarError
+        from instar_dask.store import StoreLocked
 
         try:
             return super().invoke(ctx)
+        except StoreLocked as exc:
+            click.echo(f"locked: {exc}", err=True)
+            sys.exit(EXIT_LOCKED)
         except (InstarError, FileNotFoundError, FileExistsError) as exc:
             if ctx.params.get("debug"):
                 raise
@@ -45,7 +50,11 @@ def main(debug: bool) -> None:
       instar-dask synth --out flights/msl_seed1.zarr --seed 1   build a synthetic MSL flight
       instar-dask validate flights/msl_seed1.zarr              check a flight before a long run
 
-    Every command has its own --help. Exit codes: 0 ok, 1 failure, 2 bad input, 75 locked.
+      instar-dask run pipelines/msl_landing_site.toml          the dissertation's experiment
+      instar-dask inspect runs/msl_landing_site                 convergence and estimate
+
+    Every command has its own --help. Exit codes: 0 ok (or already complete), 1 failure,
+    2 bad config or input, 75 run store locked by another run.
     """
 
 
@@ -131,3 +140,134 @@ def synth(out, seed, no_imu_errors, no_noise, no_quantisation, no_meads_errors, 
     tree = generate(s, progress=progress)
     write_flight(tree, path, overwrite=overwrite)
     click.echo(f"wrote {path}")
+
+
+@contextlib.contextmanager
+def _client(scheduler: str | None, scheduler_file: str | None, workers: int | None):
+    """A Dask client: an existing scheduler, or an in-process LocalCluster (processes, 1 thread)."""
+    import os
+
+    from distributed import Client, LocalCluster
+
+    os.environ.setdefault("NUMBA_NUM_THREADS", "1")  # spawned workers inherit it: no oversubscription
+    if scheduler or scheduler_file:
+        with Client(scheduler, scheduler_file=scheduler_file) as client:
+            yield client
+        return
+    n = workers or os.cpu_count() or 1
+    with LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0") as cluster, \
+            Client(cluster) as client:
+        yield client
+
+
+@main.command()
+@click.argument("config", type=click.Path())
+@click.option("--out", type=click.Path(), default=None, help="Run directory (default: the config's `out`).")
+@click.option("--scheduler", default=None, help="Address of an existing Dask scheduler (tcp://host:8786).")
+@click.option("--scheduler-file", default=None, type=click.Path(), help="Scheduler file of an existing cluster.")
+@click.option("--workers", default=None, type=int, help="Local workers (default: one per core).")
+@click.option("--overwrite", is_flag=True, help="Replace a store written by a different config or inputs.")
+@click.option("--progress/--no-progress", default=None, help="Progress bars (default: only on a terminal).")
+@click.option("--report/--no-report", "make_report", default=True, help="Write the report when the run completes.")
+def run(config, out, scheduler, scheduler_file, workers, overwrite, progress, make_report):
+    """Run (or resume) the INSTAR pipeline of CONFIG (a pipelines/*.toml file).
+
+    \b
+    Each iteration disperses its cases about the current nominal, integrates them on the
+    cluster, scores them against the landing site and updates the nominal and covariance
+    from the valid cases (method.md §6), until the valid fraction reaches the threshold.
+    Results go to a resumable run directory; a second run of the same config is a no-op.
+
+    \b
+    Exit codes (for cron): 0 done or already complete, 2 bad config or input (or too few valid
+    cases to continue), 75 the store is locked by another run, 1 any other failure.
+    A machine-readable <run>.summary.json beside the store tells monitoring where it is.
+    """
+    from pathlib import Path
+
+    from instar_dask.config import load_config
+    from instar_dask.pipeline import run as run_pipeline
+
+    lc = load_config(config)
+    with _client(scheduler, scheduler_file, workers) as client:
+        outcome = run_pipeline(lc, client, out=Path(out) if out else None, overwrite=overwrite,
+                               progress=progress, log=lambda m: click.echo(m, err=True))
+    if outcome.status == "already complete":
+        click.echo(f"already complete: {outcome.path}")
+    else:
+        click.echo(_format_inspect(_inspect(outcome.path)))
+        click.echo(f"run stored in {outcome.path}")
+    if make_report:
+        try:
+            from instar_dask.report import write_report
+        except ImportError:
+            return
+        rpt = write_report(outcome.path, outcome.path / "report")
+        click.echo(f"report: {rpt}")
+
+
+def _inspect(path) -> dict:
+    from instar_dask.analysis import run_summary
+
+    return run_summary(path)
+
+
+def _format_inspect(d: dict) -> str:
+    lines = ["", "Convergence (Table 4.5 form)",
+             f"{'iteration':>9} {'cases':>8} {'valid':>7} {'valid %':>8} {'mean distance (m)':>18} {'wall (s)':>9}"]
+    for r in d["iterations"]:
+        lines.append(f"{r['iteration']:>9d} {r['cases']:>8,d} {r['valid']:>7,d} {r['valid_pct']:>8.2f} "
+                     f"{r['mean_distance_m']:>18.3f} {r['wall_s']:>9.1f}")
+    if d.get("estimate"):
+        lines += ["", "Final estimate (mean +- 1 sigma of the last iteration's valid cases)"
+                  + (" vs truth" if d.get("truth") else "")]
+        for name, e in d["estimate"].items():
+            tr = d.get("truth", {}).get(name)
+            extra = f"   truth {tr:.9g}  ({(e['mean'] - tr) / e['sigma']:+.2f} sigma)" if tr is not None and e["sigma"] > 0 else ""
+            lines.append(f"  {name:>8} {e['mean']:>18.9g} +- {e['sigma']:<12.4g} {e['units']:<8}{extra}")
+    lines.append("" if d["complete"] else "(run not complete)")
+    return "\n".join(lines)
+
+
+@main.command()
+@click.argument("run_dir", type=click.Path())
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+def inspect(run_dir, as_json):
+    """Print a run's convergence table and final estimate with 1 sigma (vs truth if known)."""
+    d = _inspect(run_dir)
+    click.echo(json.dumps(d) if as_json else _format_inspect(d))
+
+
+@main.command("rerun-case")
+@click.argument("run_dir", type=click.Path())
+@click.argument("iteration", type=int)
+@click.argument("case", type=int)
+def rerun_case(run_dir, iteration, case):
+    """Re-run one CASE of ITERATION of a stored run alone and compare it bit for bit."""
+    from instar_dask.analysis import rerun_case as _rerun
+
+    r = _rerun(run_dir, iteration, case)
+    click.echo(f"iteration {iteration} case {case}: valid {r['valid']}, landing distance {r['distance_m']:.3f} m")
+    click.echo("identical to the stored result, bit for bit" if r["identical"] else
+               f"DIFFERS from the stored result: {r['differences']}")
+    if not r["identical"]:
+        sys.exit(EXIT_FAILURE)
+
+
+@main.command()
+@click.argument("run_dir", type=click.Path())
+@click.option("--out", type=click.Path(), default=None, help="Report directory (default: RUN_DIR/report).")
+def report(run_dir, out):
+    """Write the figures and an HTML/Markdown report of a run (needs matplotlib: the `report` extra).
+
+    \b
+    Convergence table and plot, landing-site dispersions per iteration with probability
+    ellipses, the estimate vs a-priori (and truth), trajectory and atmosphere bands vs time and
+    altitude, histograms with chi-squared verdicts. Opens in any browser: RUN_DIR/report/index.html
+    """
+    from pathlib import Path
+
+    from instar_dask.report import write_report
+
+    path = write_report(Path(run_dir), Path(out) if out else Path(run_dir) / "report")
+    click.echo(f"report: {path}")

@@ -109,3 +109,55 @@ def perfect_flight(perfect_flight_path):
     from instar_dask.flight import load_flight
 
     return load_flight(perfect_flight_path)
+
+
+SMOKE_TEST_CONFIG = """
+name = "{name}"
+seed = 7
+out = "{out}"
+[flight]
+path = "{flight}"
+[navigation]
+coast_step_s = 0.1
+[downselect]
+radius_m = {radius}
+[iterations]
+first_cases = {first}
+cases = 48
+max_iterations = 2
+block_size = {block}
+"""
+
+
+def write_smoke_config(tmp_path, flight, *, name="smoke", block=32, radius=2500.0, first=96, extra=""):
+    """A tiny pipeline config (96 + 48 cases, 2.5 km sphere) and its run directory."""
+    out = tmp_path / f"run_{name}"
+    p = tmp_path / f"{name}.toml"
+    p.write_text(SMOKE_TEST_CONFIG.format(name=name, out=out, flight=flight, block=block, radius=radius,
+                                          first=first) + extra)
+    return p, out
+
+
+def run_cli(cfg, *args, env=None, timeout=600):
+    import os
+    import subprocess
+    import sys
+
+    e = dict(os.environ, **(env or {}))
+    return subprocess.run([sys.executable, "-m", "instar_dask", "run", str(cfg), "--no-report", "--no-progress",
+                           *args], capture_output=True, text=True, timeout=timeout, env=e)
+
+
+@pytest.fixture(scope="session")
+def smoke_run(tmp_path_factory, synth_flight_path):
+    """A finished smoke run on 2 local workers: (config path, run directory, CompletedProcess)."""
+    tmp = tmp_path_factory.mktemp("smoke")
+    cfg, out = write_smoke_config(tmp, synth_flight_path)
+    res = run_cli(cfg, "--workers", "2")
+    assert res.returncode == 0, res.stderr
+    return cfg, out, res
+
+
+@pytest.fixture(scope="session")
+def smoke_run_path(smoke_run):
+    return smoke_run[1]

@@ -1,0 +1,267 @@
+"""Pipeline configuration: frozen dataclasses parsed from TOML, validated with field paths.
+
+Every section is a dataclass; unknown keys, wrong types and out-of-range values raise
+:class:`~instar_dask.errors.ConfigError` naming the field path (``iterations.first_cases``),
+the offending value and what is allowed. ``RunConfig.to_dict()`` is the normalised config
+(defaults resolved) whose SHA-256 is the run's identity (``config_hash``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from instar_dask.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class SyntheticFlight:
+    """A synthetic flight built by ``instar-dask synth`` when the flight file is absent."""
+
+    seed: int = 1
+    perfect: bool = False  # all sensor errors and noise off
+
+
+@dataclass(frozen=True)
+class FlightConfig:
+    path: str = "flights/msl_synthetic_seed1.zarr"  # relative to the config file's directory
+    synthetic: SyntheticFlight | None = None  # build `path` if absent
+    aerodb: str = ""  # "" = the shipped data/aero/msl_synthetic_aerodb.nc
+
+
+@dataclass(frozen=True)
+class IntegratorConfig:
+    """Hamming predictor-corrector coefficients (method.md §4.1); MSL values by default."""
+
+    A1: float = -0.5
+    A2: float = 0.5
+    a1: float = -0.5
+    a2: float = 0.5
+
+
+@dataclass(frozen=True)
+class NavigationConfig:
+    output_cadence_s: float = 1.0
+    coast_step_s: float = 0.0  # 0: the IMU step throughout (the dissertation's choice)
+    coast_end_s: float = 530.0  # end of the exo-atmospheric coast window (s after t0)
+    integrator: IntegratorConfig = field(default_factory=IntegratorConfig)
+
+
+@dataclass(frozen=True)
+class AtmosphereConfig:
+    enabled: bool = True
+    start: str = "p0_time"  # "p0_time" (when the flight's P0 applies), an event name, or seconds
+    end: str = "parachute_deployment"
+    mach_tolerance: float = 1e-6
+    max_iterations: int = 25
+    out_of_table: str = "clamp"  # "clamp" (count) or "fail" (status)
+
+
+@dataclass(frozen=True)
+class Dispersion:
+    """A non-Gaussian dispersed input: any scipy.stats distribution by name and its arguments."""
+
+    distribution: str = "norm"
+    args: tuple[float, ...] = ()
+    loc: float = 0.0
+    scale: float = 1.0
+
+
+@dataclass(frozen=True)
+class DispersionConfig:
+    """Which inputs are dispersed. The trajectory part (initial state, IMU errors) is updated by
+    the downselection; the atmosphere-only inputs keep their a-priori law in every iteration."""
+
+    initial_state: bool = True  # normal, the flight's a-priori covariance
+    imu_errors: bool = True  # normal, Table 2.3
+    imu_sigma_scale: float = 1.0  # multiplies every IMU 1-sigma
+    p0: bool = False  # initial pressure, normal with the flight's p0_sigma_rel (10 % 1-sigma)
+    mass: bool = False  # mass offset, normal with the flight's mass_sigma (16 kg 3-sigma)
+    ca: bool = False  # Pinier C_A dispersion (method.md §7): eps, A, period, phase
+    ca_L: float = 1.0  # Pinier L
+
+
+@dataclass(frozen=True)
+class DownselectConfig:
+    constraint: str = "landing_site"
+    mode: str = "uniform"  # "uniform" sphere of radius R, or "gaussian" with 3 sigma = R
+    radius_m: float = 0.0  # 0: the flight's landing_uncertainty
+    policy: str = "instar"  # the dissertation's update (eq. 4.24-4.25)
+
+
+@dataclass(frozen=True)
+class IterationsConfig:
+    first_cases: int = 50_000
+    cases: int = 1_000
+    max_iterations: int = 10
+    stop_valid_fraction: float = 0.985
+    block_size: int = 256  # cases per task and per Zarr chunk (a multiple of 16)
+
+
+@dataclass(frozen=True)
+class StorageConfig:
+    keep_profiles: str = "valid"  # "valid", "all" or "none"
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    name: str = "run"
+    seed: int = 0
+    out: str = ""  # default store path (relative to the config file); "" = runs/<name>.zarr
+    description: str = ""
+    flight: FlightConfig = field(default_factory=FlightConfig)
+    navigation: NavigationConfig = field(default_factory=NavigationConfig)
+    atmosphere: AtmosphereConfig = field(default_factory=AtmosphereConfig)
+    dispersions: DispersionConfig = field(default_factory=DispersionConfig)
+    downselect: DownselectConfig = field(default_factory=DownselectConfig)
+    iterations: IterationsConfig = field(default_factory=IterationsConfig)
+    storage: StorageConfig = field(default_factory=StorageConfig)
+
+    def to_dict(self) -> dict:
+        return _plain(dataclasses.asdict(self))
+
+    def canonical_json(self) -> str:
+        return json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
+
+    @property
+    def config_hash(self) -> str:
+        return hashlib.sha256(self.canonical_json().encode()).hexdigest()
+
+
+CHOICES = {
+    "downselect.mode": ("uniform", "gaussian"),
+    "downselect.policy": ("instar",),
+    "downselect.constraint": ("landing_site",),
+    "storage.keep_profiles": ("valid", "all", "none"),
+    "atmosphere.out_of_table": ("clamp", "fail"),
+}
+POSITIVE = {"iterations.first_cases", "iterations.cases", "iterations.max_iterations", "iterations.block_size",
+            "navigation.output_cadence_s", "atmosphere.mach_tolerance", "atmosphere.max_iterations"}
+NON_NEGATIVE = {"navigation.coast_step_s", "downselect.radius_m", "dispersions.imu_sigma_scale", "seed",
+                "dispersions.ca_L"}
+
+
+def _plain(x):
+    if isinstance(x, dict):
+        return {k: _plain(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_plain(v) for v in x]
+    return x
+
+
+def _type_name(tp) -> str:
+    return getattr(tp, "__name__", str(tp))
+
+
+def _build(cls, data, path: str):
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path or 'config'}: expected a table (section), got {data!r}")
+    hints = typing.get_type_hints(cls)
+    names = [f.name for f in dataclasses.fields(cls)]
+    unknown = sorted(set(data) - set(names))
+    if unknown:
+        raise ConfigError(f"{path + '.' if path else ''}{unknown[0]}: unknown key; allowed keys in "
+                          f"[{path or 'top level'}] are {names}")
+    kwargs = {}
+    for name in names:
+        if name not in data:
+            continue
+        fpath = f"{path}.{name}" if path else name
+        kwargs[name] = _value(hints[name], data[name], fpath)
+    return cls(**kwargs)
+
+
+def _value(tp, v, path):
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        return None if v is None else _value(args[0], v, path)
+    if dataclasses.is_dataclass(tp):
+        return _build(tp, v, path)
+    if origin is tuple:
+        if not isinstance(v, list):
+            raise ConfigError(f"{path}: expected a list of numbers, got {v!r}")
+        return tuple(_value(float, x, f"{path}[{i}]") for i, x in enumerate(v))
+    if tp is bool:
+        if not isinstance(v, bool):
+            raise ConfigError(f"{path}: expected true or false, got {v!r}")
+        return v
+    if tp is int:
+        if isinstance(v, bool) or not isinstance(v, int):
+            raise ConfigError(f"{path}: expected an integer, got {v!r} ({type(v).__name__})")
+        return _check(path, v)
+    if tp is float:
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise ConfigError(f"{path}: expected a number, got {v!r} ({type(v).__name__})")
+        return _check(path, float(v))
+    if tp is str:
+        if isinstance(v, (int, float)) and not isinstance(v, bool) and path.startswith("atmosphere."):
+            return repr(float(v))
+        if not isinstance(v, str):
+            raise ConfigError(f"{path}: expected a string, got {v!r}")
+        if path in CHOICES and v not in CHOICES[path]:
+            raise ConfigError(f"{path}: {v!r} is not allowed; choose one of {list(CHOICES[path])}")
+        return v
+    raise ConfigError(f"{path}: unsupported type {_type_name(tp)}")
+
+
+def _check(path, v):
+    if path in POSITIVE and v <= 0:
+        raise ConfigError(f"{path}: must be > 0, got {v!r}")
+    if path in NON_NEGATIVE and v < 0:
+        raise ConfigError(f"{path}: must be >= 0, got {v!r}")
+    if path == "iterations.stop_valid_fraction" and not 0 < v <= 1:
+        raise ConfigError(f"{path}: must be in (0, 1], got {v!r} (0.985 means 98.5 %)")
+    if path == "iterations.block_size" and v % 16:
+        raise ConfigError(f"{path}: must be a multiple of 16 (the kernel's lane block), got {v!r}; try {max(16, v // 16 * 16)}")
+    return v
+
+
+def parse_config(data: dict) -> RunConfig:
+    """A validated :class:`RunConfig` from a TOML-like dict."""
+    return _build(RunConfig, data, "")
+
+
+@dataclass(frozen=True)
+class LoadedConfig:
+    """A config with its source text and the directory relative paths are resolved against."""
+
+    config: RunConfig
+    text: str
+    path: Path
+
+    @property
+    def base(self) -> Path:
+        return self.path.parent
+
+    def resolve(self, rel: str) -> Path:
+        p = Path(rel).expanduser()
+        return p if p.is_absolute() else (self.base / p).resolve()
+
+    @property
+    def store_path(self) -> Path:
+        return self.resolve(self.config.out or f"runs/{self.config.name}.zarr")
+
+
+def load_config(path) -> LoadedConfig:
+    """Read and validate a pipeline TOML file."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise ConfigError(f"config file {path} does not exist (examples are in pipelines/)") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+    try:
+        cfg = parse_config(data)
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}") from None
+    return LoadedConfig(cfg, text, path.resolve())

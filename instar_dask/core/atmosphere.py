@@ -1,0 +1,307 @@
+"""Classical atmosphere reconstruction along a trajectory (method.md §5, eq. 4.9-4.14).
+
+At every sample k of the window [t_s, t_e]:
+
+1. density     rho_k = -2 m(t_k) a_x,k / (V_k^2 C_A S)          (a_x: body-x specific force)
+2. pressure    P_k = P_{k-1} - rho_{k-1} g_{k-1} (h_k - h_{k-1}),  P = P0 at t_s,  g = mu / r^2
+3. temperature T_k = P_k Mm / (rho_k Ru)
+4. Mach        M_k = V_k / sqrt(gamma P_k / rho_k)
+5. iterate 1-4 (C_A depends on Mach) until |M_new - M| <= tol M_new, at most ``max_iter`` times
+6. dynamic pressure q_k = rho_k V_k^2 / 2
+
+P_k depends only on step k-1, so the iteration is the fixed point rho <-> Mach at fixed P_k.
+The first guess is the previous step's Mach (at t_s: V / sqrt(gamma Ru/Mm T_guess)).
+C_A comes from a 2-D table C_A(Mach, alpha_T) (``instar_dask.core.aero.interp2``: bilinear,
+clamped, flagged) times the optional Pinier dispersion (method.md §7)
+
+    C~_A = C_A + U [eps L + (1 - |eps| L) G(t)],  G = A sin(2 pi f t + phase),  U = sigma_CA(M) C_A
+
+sigma_CA the 3-sigma relative uncertainty: ``sigma_rel_hi`` (3 %) at Mach >= ``sigma_mach_hi``
+(10), ``sigma_rel_lo`` (10 %) at Mach <= ``sigma_mach_lo`` (5), linear in Mach between
+(the Knudsen > 0.1 regime is not modelled). eps = A = 0 means no dispersion. t is seconds after t0.
+
+Nothing here raises inside a kernel: per-case status counts (``ATM_STATUS_NAMES``) record
+steps that did not converge, C_A lookups clamped at the table edge, and non-physical steps
+(rho <= 0 or P <= 0, e.g. a_x >= 0). Non-physical steps keep their computed rho (the
+pressure integration goes on with it) and report Mach = NaN.
+
+Mass: piecewise linear in time with steps (a repeated node time is a step, right-continuous,
+held constant outside the nodes) plus a per-case offset.
+
+Arrays
+------
+``cfg`` (N_CFG,) float64 — :func:`atmosphere_config`.
+``par`` (N_ATM_PARAMS,) per case — [P0 (Pa), mass offset (kg), eps, A, f (Hz), phase (rad), L]
+(:data:`ATM_PARAM_NAMES`, :func:`atmosphere_params`).
+Outputs per sample: :data:`ATM_QUANTITIES`.
+"""
+
+import math
+
+import numpy as np
+
+from instar_dask.constants import (
+    GAS_CONSTANT_J_MOL_K,
+    MARS_GAMMA,
+    MARS_GM_M3_S2,
+    MARS_MOLAR_MASS_KG_MOL,
+    MARS_OMEGA_RAD_S,
+    MARS_R_EQ_M,
+)
+from instar_dask.core._jit import njit
+from instar_dask.core.aero import interp2
+
+MU = MARS_GM_M3_S2
+R_EQ = MARS_R_EQ_M
+OMEGA = MARS_OMEGA_RAD_S
+TWO_PI = 2.0 * math.pi
+
+# cfg layout
+CFG_AREA, CFG_GAMMA, CFG_MOLAR_MASS, CFG_GAS_CONSTANT, CFG_TOL, CFG_MAX_ITER = 0, 1, 2, 3, 4, 5
+CFG_SIG_MACH_LO, CFG_SIG_MACH_HI, CFG_SIG_REL_LO, CFG_SIG_REL_HI, CFG_T_GUESS = 6, 7, 8, 9, 10
+N_CFG = 11
+
+ATM_PARAM_NAMES = ("P0", "mass_offset", "ca_eps", "ca_amplitude", "ca_frequency", "ca_phase", "ca_L")
+ATM_PARAM_UNITS = ("Pa", "kg", "1", "1", "Hz", "rad", "1")
+N_ATM_PARAMS = 7
+
+ATM_QUANTITIES = ("density", "pressure", "temperature", "mach", "dynamic_pressure",
+                  "axial_force_coefficient")
+ATM_UNITS = ("kg m-3", "Pa", "K", "1", "Pa", "1")
+ATM_STATUS_NAMES = ("atm_steps", "atm_not_converged", "atm_out_of_table", "atm_invalid")
+
+
+def atmosphere_config(reference_area_m2, *, gamma=MARS_GAMMA, molar_mass_kg_mol=MARS_MOLAR_MASS_KG_MOL,
+                      gas_constant=GAS_CONSTANT_J_MOL_K, mach_tol=1e-6, max_iter=50,
+                      sigma_mach_lo=5.0, sigma_mach_hi=10.0, sigma_rel_lo=0.10, sigma_rel_hi=0.03,
+                      t_guess_K=150.0):
+    """The (N_CFG,) settings vector of the atmosphere kernels (defaults: MSL, method.md §5/§7)."""
+    if not reference_area_m2 > 0:
+        raise ValueError(f"reference_area_m2 must be > 0, got {reference_area_m2}")
+    if not mach_tol > 0 or int(max_iter) < 1:
+        raise ValueError(f"mach_tol must be > 0 and max_iter >= 1, got {mach_tol}, {max_iter}")
+    if not sigma_mach_hi > sigma_mach_lo:
+        raise ValueError(f"sigma_mach_hi ({sigma_mach_hi}) must exceed sigma_mach_lo ({sigma_mach_lo})")
+    cfg = np.empty(N_CFG)
+    cfg[CFG_AREA] = reference_area_m2
+    cfg[CFG_GAMMA] = gamma
+    cfg[CFG_MOLAR_MASS] = molar_mass_kg_mol
+    cfg[CFG_GAS_CONSTANT] = gas_constant
+    cfg[CFG_TOL] = mach_tol
+    cfg[CFG_MAX_ITER] = int(max_iter)
+    cfg[CFG_SIG_MACH_LO] = sigma_mach_lo
+    cfg[CFG_SIG_MACH_HI] = sigma_mach_hi
+    cfg[CFG_SIG_REL_LO] = sigma_rel_lo
+    cfg[CFG_SIG_REL_HI] = sigma_rel_hi
+    cfg[CFG_T_GUESS] = t_guess_K
+    return cfg
+
+
+def atmosphere_params(P0, mass_offset=0.0, eps=0.0, amplitude=0.0, frequency=0.0, phase=0.0, L=1.0):
+    """Per-case parameter rows (..., 7) broadcast from the arguments (see ATM_PARAM_NAMES)."""
+    cols = np.broadcast_arrays(*(np.asarray(x, dtype=float) for x in
+                                 (P0, mass_offset, eps, amplitude, frequency, phase, L)))
+    return np.ascontiguousarray(np.stack(cols, axis=-1))
+
+
+def check_tables(ca_mach, ca_alpha, ca_table, mass_t, mass_kg):
+    """Validate and normalise the C_A table and mass schedule (float64, C-contiguous)."""
+    x = np.ascontiguousarray(ca_mach, dtype=float)
+    y = np.ascontiguousarray(ca_alpha, dtype=float)
+    tab = np.ascontiguousarray(ca_table, dtype=float)
+    for name, ax in (("C_A Mach axis", x), ("C_A alpha_T axis", y)):
+        if ax.ndim != 1 or ax.size < 2 or not np.all(np.diff(ax) > 0):
+            raise ValueError(f"{name} must be strictly increasing with >= 2 nodes, got {ax!r}")
+    if tab.shape != (x.size, y.size) or not np.all(np.isfinite(tab)):
+        raise ValueError(f"C_A table must be finite with shape (n_mach, n_alpha) = {(x.size, y.size)}, "
+                         f"got {tab.shape}")
+    mt = np.ascontiguousarray(mass_t, dtype=float)
+    mk = np.ascontiguousarray(mass_kg, dtype=float)
+    if mt.ndim != 1 or mt.shape != mk.shape or mt.size < 1 or np.any(np.diff(mt) < 0):
+        raise ValueError("mass schedule: node times must be non-decreasing and as long as the masses "
+                         f"(got {mt.shape} times, {mk.shape} masses)")
+    return x, y, tab, mt, mk
+
+
+@njit
+def mass_at(t, node_t, node_m):
+    """Mass [kg] at t: linear between nodes, right-continuous at repeated node times, held outside."""
+    n = node_t.shape[0]
+    if t < node_t[0] or n == 1:
+        return node_m[0]
+    i = n - 1
+    while node_t[i] > t:  # last node with node_t[i] <= t (after any step)
+        i -= 1
+    if i == n - 1:
+        return node_m[n - 1]
+    w = (t - node_t[i]) / (node_t[i + 1] - node_t[i])
+    return node_m[i] + w * (node_m[i + 1] - node_m[i])
+
+
+@njit(forceinline=True)
+def sigma_ca(mach, cfg):
+    """3-sigma relative C_A uncertainty at ``mach`` (linear blend between the two regimes)."""
+    lo, hi = cfg[CFG_SIG_MACH_LO], cfg[CFG_SIG_MACH_HI]
+    if mach >= hi:
+        return cfg[CFG_SIG_REL_HI]
+    if mach <= lo:
+        return cfg[CFG_SIG_REL_LO]
+    w = (mach - lo) / (hi - lo)
+    return cfg[CFG_SIG_REL_LO] + w * (cfg[CFG_SIG_REL_HI] - cfg[CFG_SIG_REL_LO])
+
+
+@njit(forceinline=True)
+def pinier_ca(ca, mach, g_t, eps, L, cfg):
+    """Pinier-dispersed C~_A = C_A + sigma(M) C_A [eps L + (1 - |eps| L) G(t)] (g_t = G(t))."""
+    u = sigma_ca(mach, cfg) * ca
+    return ca + u * (eps * L + (1.0 - abs(eps) * L) * g_t)
+
+
+@njit(forceinline=True)
+def flow_angles(q1, q2, q3, q4, vx, vy, vz, cb):
+    """(alpha, beta, alpha_T, |V|) of the M-frame planet-relative velocity (3.39-3.42).
+
+    [u, v, w] = C_b/vehicle A(q) V; alpha = atan2(w, u), beta = asin(v/|V|), and
+    alpha_T = acos(cos alpha cos beta) = atan2(sqrt(v^2 + w^2), u) (the well-conditioned form).
+    ``cb`` is C_b/vehicle as a row-major 9-tuple.
+    """
+    ee = q1 * q1 + q2 * q2 + q3 * q3
+    s = q4 * q4 - ee
+    ev2 = 2.0 * (q1 * vx + q2 * vy + q3 * vz)
+    m2q4 = -2.0 * q4
+    # A(q) V = s V + 2 (e.V) e - 2 q4 (e x V)
+    xv = s * vx + ev2 * q1 + m2q4 * (q2 * vz - q3 * vy)
+    yv = s * vy + ev2 * q2 + m2q4 * (q3 * vx - q1 * vz)
+    zv = s * vz + ev2 * q3 + m2q4 * (q1 * vy - q2 * vx)
+    u = cb[0] * xv + cb[1] * yv + cb[2] * zv
+    v = cb[3] * xv + cb[4] * yv + cb[5] * zv
+    w = cb[6] * xv + cb[7] * yv + cb[8] * zv
+    vm = math.sqrt(u * u + v * v + w * w)
+    alpha = math.atan2(w, u)
+    sb = min(1.0, max(-1.0, v / vm))
+    beta = math.asin(sb)
+    alpha_t = math.atan2(math.sqrt(v * v + w * w), u)
+    return alpha, beta, alpha_t, vm
+
+
+@njit(forceinline=True)
+def atm_step(t, h, rmag, V, alpha_t, a_x, first, P_prev, rho_prev, g_prev, h_prev, M_prev,
+             P0, dmass, eps, amp, freq, phase, L, cfg, mass_t, mass_kg, ca_mach, ca_alpha, ca_table):
+    """One sample of the reconstruction (steps 1-6 above).
+
+    Returns (rho, P, T, Mach, qbar, C_A, g, not_converged, out_of_table, invalid); the last
+    three are 0/1 ints. ``first`` starts the hydrostatic integration at P0.
+    """
+    g = MU / (rmag * rmag)
+    if first:
+        P = P0
+    else:
+        P = P_prev - rho_prev * g_prev * (h - h_prev)
+    m = mass_at(t, mass_t, mass_kg) + dmass
+    gam = cfg[CFG_GAMMA]
+    tol = cfg[CFG_TOL]
+    max_iter = int(cfg[CFG_MAX_ITER])
+    dispersed = eps != 0.0 or amp != 0.0
+    g_t = amp * math.sin(TWO_PI * freq * t + phase) if dispersed else 0.0
+    num = -2.0 * m * a_x
+    den = V * V * cfg[CFG_AREA]
+    M = M_prev
+    if not (M > 0.0 and M < math.inf):
+        M = V / math.sqrt(gam * cfg[CFG_GAS_CONSTANT] / cfg[CFG_MOLAR_MASS] * cfg[CFG_T_GUESS])
+    rho = math.nan
+    ca = math.nan
+    oot = 0
+    converged = 0
+    invalid = 0
+    for _ in range(max_iter):
+        ca, oot = interp2(ca_mach, ca_alpha, ca_table, M, alpha_t)
+        if dispersed:
+            ca = pinier_ca(ca, M, g_t, eps, L, cfg)
+        rho = num / (den * ca)
+        if not (rho > 0.0 and P > 0.0):
+            invalid = 1
+            M = math.nan
+            break
+        m_new = V / math.sqrt(gam * P / rho)
+        if abs(m_new - M) <= tol * m_new:
+            M = m_new
+            converged = 1
+            break
+        M = m_new
+    T = P * cfg[CFG_MOLAR_MASS] / (rho * cfg[CFG_GAS_CONSTANT])
+    qbar = 0.5 * rho * V * V
+    not_converged = 1 - converged - invalid
+    return rho, P, T, M, qbar, ca, g, not_converged, oot, invalid
+
+
+@njit
+def _atmosphere_profile(t, r, v, q, a_x, cb, cfg, mass_t, mass_kg, ca_mach, ca_alpha, ca_table,
+                        par, out, status):
+    n = t.shape[0]
+    cbt = (cb[0, 0], cb[0, 1], cb[0, 2], cb[1, 0], cb[1, 1], cb[1, 2], cb[2, 0], cb[2, 1], cb[2, 2])
+    P = rho = g = h = M = math.nan
+    for k in range(n):
+        rx, ry, rz = r[k, 0], r[k, 1], r[k, 2]
+        rmag = math.sqrt(rx * rx + ry * ry + rz * rz)
+        hk = rmag - R_EQ
+        vrx = v[k, 0] + OMEGA * ry
+        vry = v[k, 1] - OMEGA * rx
+        vrz = v[k, 2]
+        _, _, alpha_t, vm = flow_angles(q[k, 0], q[k, 1], q[k, 2], q[k, 3], vrx, vry, vrz, cbt)
+        rho, P, T, M, qbar, ca, g, nc, oot, inv = atm_step(
+            t[k], hk, rmag, vm, alpha_t, a_x[k], k == 0, P, rho, g, h, M,
+            par[0], par[1], par[2], par[3], par[4], par[5], par[6],
+            cfg, mass_t, mass_kg, ca_mach, ca_alpha, ca_table)
+        h = hk
+        out[k, 0] = rho
+        out[k, 1] = P
+        out[k, 2] = T
+        out[k, 3] = M
+        out[k, 4] = qbar
+        out[k, 5] = ca
+        status[0] += 1
+        status[1] += nc
+        status[2] += oot
+        status[3] += inv
+
+
+def reconstruct_atmosphere(t, r_M, v_M, q, a_body_x, *, ca_table, mass_schedule, config, params,
+                           vehicle_to_body=None):
+    """Atmosphere along a sampled trajectory (method.md §5), e.g. a truth or reconstructed one.
+
+    Parameters
+    ----------
+    t : (n,) s after t0, increasing; the first sample is t_s (P = P0 there)
+    r_M, v_M : (n, 3) M-frame position [m] and inertial velocity [m/s]
+    q : (n, 4) attitude quaternions (scalar last, M -> vehicle)
+    a_body_x : (n,) body-x specific force [m/s^2] (negative while decelerating)
+    ca_table : (mach_axis (nm,), alpha_T_axis (na,) [rad], table (nm, na))
+    mass_schedule : (node_times (m,), node_masses (m,)) [s, kg]
+    config : (N_CFG,) from :func:`atmosphere_config`
+    params : (7,) per-case row from :func:`atmosphere_params`
+    vehicle_to_body : (3, 3) C_b/vehicle (default identity)
+
+    Returns
+    -------
+    (profile (n, 6) in the order of ATM_QUANTITIES, status (4,) int64 in the order of
+    ATM_STATUS_NAMES)
+    """
+    t = np.ascontiguousarray(t, dtype=float)
+    n = t.size
+    r = np.ascontiguousarray(r_M, dtype=float)
+    v = np.ascontiguousarray(v_M, dtype=float)
+    qq = np.ascontiguousarray(q, dtype=float)
+    ax = np.ascontiguousarray(a_body_x, dtype=float)
+    if r.shape != (n, 3) or v.shape != (n, 3) or qq.shape != (n, 4) or ax.shape != (n,):
+        raise ValueError(f"trajectory shapes: t {t.shape}, r {r.shape}, v {v.shape}, q {qq.shape}, "
+                         f"a_body_x {ax.shape}; expected (n,), (n,3), (n,3), (n,4), (n,)")
+    x, y, tab, mt, mk = check_tables(*ca_table, *mass_schedule)
+    cfg = np.ascontiguousarray(config, dtype=float)
+    par = np.ascontiguousarray(params, dtype=float)
+    if cfg.shape != (N_CFG,) or par.shape != (N_ATM_PARAMS,):
+        raise ValueError(f"config must be ({N_CFG},) and params ({N_ATM_PARAMS},), got {cfg.shape}, {par.shape}")
+    cb = np.eye(3) if vehicle_to_body is None else np.ascontiguousarray(vehicle_to_body, dtype=float)
+    out = np.empty((n, len(ATM_QUANTITIES)))
+    status = np.zeros(len(ATM_STATUS_NAMES), dtype=np.int64)
+    _atmosphere_profile(t, r, v, qq, ax, cb, cfg, mt, mk, x, y, tab, par, out, status)
+    return out, status

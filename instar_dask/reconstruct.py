@@ -1,0 +1,262 @@
+"""Integrate one block of dispersed cases: numpy in, numpy out (no Dask, no xarray).
+
+:func:`reconstruct_block` takes an :class:`~instar_dask.flight.ImuRecord` (or a
+:class:`PreparedImu` built once per worker with :func:`prepare_imu`), the cases' initial
+states (K, 9) and IMU errors (K, 15), optional atmosphere parameters (K, 7), pads the block to
+whole 16-lane kernel blocks, runs the batched navigation kernel and returns a
+:class:`BlockResult`:
+
+* ``final_state`` (K, 10) [r (m), v (m/s), q] in M at the last step;
+* ``profiles`` (K, n_out, n_quantity) at the output steps, quantity names in ``quantities``
+  (``NAV_QUANTITIES``, then ``ATM_QUANTITIES`` when an atmosphere window is given; NaN
+  outside the window);
+* ``status`` (K, n_status) int64 counts named in ``status_names``.
+
+Each case's result does not depend on the other cases of the block, on the block size or on
+the padding (the kernel is bit-identical to the one-case reference kernel).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from instar_dask.core import navigation as nav
+from instar_dask.core.atmosphere import (
+    ATM_PARAM_NAMES,
+    N_ATM_PARAMS,
+    atmosphere_config,
+    check_tables,
+)
+from instar_dask.core.imu import N_IMU_PARAMS, imu_coefficients
+from instar_dask.core.integrator import MSL_HAMMING, check_coefficients, hamming_coefficients
+
+LANES = nav.LANES
+QUANTITIES = nav.QUANTITIES
+UNITS = nav.UNITS
+STATUS_NAMES = nav.STATUS_NAMES
+STATE_NAMES = nav.STATE_NAMES
+
+
+@dataclass(frozen=True)
+class StepSchedule:
+    """Integration step schedule **[choice]** (method.md §4.1 uses the IMU step throughout).
+
+    ``coarse_factor`` m > 1 integrates the coast window ``coast_window_s`` = (t_start, t_end)
+    [s after t0] with step m dt, using the IMU increments summed over each coarse step (window
+    means, see ``navigation._coarse_samples``), and restarts the multistep history with RK4 at
+    each change of step, with the increment corrections of ``navigation.junction_corrections``.
+    The default (m = 1) is the dissertation's fixed IMU step. E.g.
+    ``StepSchedule(10, (-10.0, 530.0))`` halves the work of the MSL arc and moves the landing
+    by < 1 cm on the MSL-like benchmark record with readout noise. Use it only where the
+    vehicle coasts: rates and specific force must vary slowly on the scale of m dt (a 0.9 Hz
+    oscillation of 0.8 deg/s in the coast costs 0.16 m at m = 20).
+    """
+
+    coarse_factor: int = 1
+    coast_window_s: tuple[float, float] | None = None
+
+    def __post_init__(self):
+        if int(self.coarse_factor) < 1:
+            raise ValueError(f"StepSchedule.coarse_factor must be >= 1, got {self.coarse_factor}")
+        if self.coast_window_s is not None:
+            a, b = self.coast_window_s
+            if not b > a:
+                raise ValueError(f"StepSchedule.coast_window_s must be (start, end) with end > start, "
+                                 f"got {self.coast_window_s}")
+
+
+@dataclass(frozen=True)
+class AtmosphereSetup:
+    """Atmosphere reconstruction settings (method.md §5): window, C_A table, mass, area, solver.
+
+    ``ca_table`` is C_A(Mach, alpha_T) on ``ca_mach`` x ``ca_alpha_total`` [rad] (strictly
+    increasing, possibly non-uniform; bilinear, clamped and counted outside). The mass schedule
+    is piecewise linear in time, a repeated node time is a step (right-continuous).
+    """
+
+    window_s: tuple[float, float]
+    ca_mach: np.ndarray
+    ca_alpha_total: np.ndarray
+    ca_table: np.ndarray
+    mass_time_s: np.ndarray
+    mass_kg: np.ndarray
+    reference_area_m2: float
+    mach_tol: float = 1e-6
+    max_iter: int = 50
+    sigma_mach_lo: float = 5.0
+    sigma_mach_hi: float = 10.0
+    sigma_rel_lo: float = 0.10
+    sigma_rel_hi: float = 0.03
+    t_guess_K: float = 150.0
+
+    def config(self) -> np.ndarray:
+        return atmosphere_config(self.reference_area_m2, mach_tol=self.mach_tol, max_iter=self.max_iter,
+                                 sigma_mach_lo=self.sigma_mach_lo, sigma_mach_hi=self.sigma_mach_hi,
+                                 sigma_rel_lo=self.sigma_rel_lo, sigma_rel_hi=self.sigma_rel_hi,
+                                 t_guess_K=self.t_guess_K)
+
+
+@dataclass(frozen=True)
+class PreparedImu:
+    """An IMU record laid out on the integration nodes of a step schedule (reusable)."""
+
+    time: np.ndarray  # (n,) IMU grid [s after t0]
+    dt: float
+    nodes: dict  # navigation.prepare_nodes output
+    imu_to_vehicle: np.ndarray
+    vehicle_to_body: np.ndarray
+    cm_lever_arm: np.ndarray
+    first_step: int
+    last_step: int
+    schedule: StepSchedule
+
+
+@dataclass(frozen=True)
+class BlockResult:
+    """Results of one block of K cases (arrays indexed by case first)."""
+
+    final_state: np.ndarray  # (K, 10) [r, v, q] in M
+    final_time: float  # s after t0
+    time: np.ndarray  # (n_out,) s after t0
+    step: np.ndarray  # (n_out,) IMU grid index of each output
+    profiles: np.ndarray  # (K, n_out, n_quantity)
+    quantities: tuple[str, ...]
+    units: tuple[str, ...]
+    status: np.ndarray  # (K, n_status) int64
+    status_names: tuple[str, ...] = STATUS_NAMES
+    state_names: tuple[str, ...] = STATE_NAMES
+
+    def quantity(self, name: str) -> np.ndarray:
+        """Profile (K, n_out) of one quantity by name."""
+        try:
+            return self.profiles[:, :, self.quantities.index(name)]
+        except ValueError:
+            raise KeyError(f"unknown quantity {name!r}; available: {self.quantities}") from None
+
+
+def prepare_imu(imu, schedule: StepSchedule | None = None, *, start_time=None, end_time=None,
+                coefficients=None) -> PreparedImu:
+    """Lay an ImuRecord out on the nodes of ``schedule`` for the kernels (once per flight and
+    schedule; reusable for every block).
+
+    The arc runs from ``start_time`` (default: the first sample; the initial state's epoch) to
+    ``end_time`` (default: the last sample), both snapped to the grid. ``coefficients``: the
+    Hamming coefficients the blocks will use (default MSL); a multi-segment schedule's junction
+    corrections depend on them.
+    """
+    if isinstance(imu, PreparedImu):
+        return imu
+    schedule = StepSchedule() if schedule is None else schedule
+    t = np.asarray(imu.time, dtype=float)
+    dt = float(imu.dt)
+    n = t.size
+    first = 0 if start_time is None else int(np.clip(np.rint((start_time - t[0]) / dt), 0, n - 1))
+    last = n - 1 if end_time is None else int(np.clip(np.rint((end_time - t[0]) / dt), 0, n - 1))
+    coarse = None
+    if schedule.coast_window_s is not None:
+        coarse = tuple(int(np.rint((x - t[0]) / dt)) for x in schedule.coast_window_s)
+    segs, facs = nav.step_schedule(n, first=first, last=last, coarse_factor=schedule.coarse_factor,
+                                   coarse_steps=coarse)
+    lever = np.asarray(imu.cm_lever_arm, dtype=float)
+    nodes = nav.prepare_nodes(t, imu.specific_force, imu.body_rate, dt, segs, facs,
+                              rate_derivative=bool(np.any(lever != 0.0)),
+                              coefficients=_coefficients(coefficients))
+    return PreparedImu(t, dt, nodes, np.asarray(imu.imu_to_vehicle, dtype=float),
+                       np.asarray(imu.vehicle_to_body, dtype=float), lever, first, last, schedule)
+
+
+def _coefficients(coefficients) -> np.ndarray:
+    if coefficients is None:
+        return hamming_coefficients(*MSL_HAMMING)
+    if np.size(coefficients) == 4:
+        return hamming_coefficients(*np.asarray(coefficients, dtype=float))
+    return check_coefficients(coefficients)
+
+
+def _pad(a: np.ndarray, kp: int) -> np.ndarray:
+    k = a.shape[0]
+    if k == kp:
+        return np.ascontiguousarray(a)
+    return np.ascontiguousarray(np.concatenate([a, np.repeat(a[-1:], kp - k, axis=0)]))
+
+
+def reconstruct_block(imu, initial_state, imu_errors, *, coefficients=None, output_steps=None,
+                      schedule: StepSchedule | None = None, atmosphere: AtmosphereSetup | None = None,
+                      atm_params=None, end_time=None, kernel: str = "batched") -> BlockResult:
+    """Integrate K dispersed cases over the shared IMU record (method.md §4, §5).
+
+    Parameters
+    ----------
+    imu : ImuRecord or PreparedImu (see :func:`prepare_imu`)
+    initial_state : (K, 9) [X, Y, Z, V_X, V_Y, V_Z, theta_X, theta_Y, theta_Z] in M at the IMU
+        start (m, m/s, rad; C_vehicle/M = R1(theta_X) R2(theta_Y) R3(theta_Z))
+    imu_errors : (K, 15) [b_a, s_a, b_w, s_w, phi] (instar_dask.msl.IMU_PARAM_NAMES)
+    coefficients : (13,) Hamming coefficients, or (A1, A2, a1, a2); default MSL
+    output_steps : IMU grid indices of the outputs (default 1 Hz + ends; see
+        ``navigation.output_steps``); snapped to the nearest integration node
+    schedule : StepSchedule (default: the IMU step everywhere); ignored for a PreparedImu
+    atmosphere : AtmosphereSetup to reconstruct the atmosphere in its window
+    atm_params : (K, 7) per-case [P0, mass offset, eps, A, f, phase, L] (ATM_PARAM_NAMES)
+    end_time : last time of the arc [s after t0] (default: the last IMU sample)
+    kernel : "batched" (AoSoA kernel, the fast path) or "reference" (the one-case kernel,
+        case by case; bit-identical results, for checks and re-running single cases)
+    """
+    if kernel not in ("batched", "reference"):
+        raise ValueError(f"kernel must be 'batched' or 'reference', got {kernel!r}")
+    C = _coefficients(coefficients)
+    prep = prepare_imu(imu, schedule, end_time=end_time, coefficients=C)
+    x9 = np.atleast_2d(np.asarray(initial_state, dtype=float))
+    p15 = np.atleast_2d(np.asarray(imu_errors, dtype=float))
+    K = x9.shape[0]
+    if x9.shape != (K, 9) or p15.shape != (K, N_IMU_PARAMS):
+        raise ValueError(f"initial_state must be (K, 9) and imu_errors (K, 15) for the same K; "
+                         f"got {x9.shape} and {p15.shape}")
+    if not (np.all(np.isfinite(x9)) and np.all(np.isfinite(p15))):
+        raise ValueError("initial_state and imu_errors must be finite")
+    nodes = prep.nodes
+    steps = nav.output_steps(prep.time[prep.first_step:prep.last_step + 1]) + prep.first_step \
+        if output_steps is None else np.asarray(output_steps, dtype=np.int64)
+    out_nodes, out_steps = nav.steps_to_nodes(nodes["node_step"], nodes["seg_nodes"], steps)
+    kp = -(-K // LANES) * LANES
+    x0 = _pad(nav.initial_states(x9), kp)
+    coef = _pad(imu_coefficients(p15, prep.imu_to_vehicle), kp)
+    atm = None
+    par = None
+    if atmosphere is not None:
+        mach, alpha, tab, mt, mk = check_tables(atmosphere.ca_mach, atmosphere.ca_alpha_total,
+                                                atmosphere.ca_table, atmosphere.mass_time_s,
+                                                atmosphere.mass_kg)
+        ts, te = atmosphere.window_s
+        win = nav.window_nodes(nodes["node_time"], nodes["seg_nodes"], ts, te)
+        atm = (win, atmosphere.config(), mt, mk, mach, alpha, tab)
+        if atm_params is None:
+            raise ValueError(f"atm_params (K, {N_ATM_PARAMS}) are required with an atmosphere: "
+                             f"columns {ATM_PARAM_NAMES}")
+        par = np.atleast_2d(np.asarray(atm_params, dtype=float))
+        if par.shape != (K, N_ATM_PARAMS) or not np.all(np.isfinite(par)):
+            raise ValueError(f"atm_params must be finite with shape ({K}, {N_ATM_PARAMS}), got {par.shape}")
+        par = _pad(par, kp)
+    if kernel == "batched":
+        prof, final, status = nav.run_blocks(nodes, x0, coef, C, out_nodes, lever=prep.cm_lever_arm,
+                                             vehicle_to_body=prep.vehicle_to_body, atmosphere=atm,
+                                             atm_par=par)
+    else:
+        runs = [nav.run_one(nodes, x0[i], coef[i], C, out_nodes, lever=prep.cm_lever_arm,
+                            vehicle_to_body=prep.vehicle_to_body, atmosphere=atm,
+                            atm_par=None if par is None else par[i]) for i in range(K)]
+        prof = np.stack([r[0] for r in runs], axis=-1)
+        final = np.stack([r[1] for r in runs])
+        status = np.stack([r[2] for r in runs])
+    n_q = prof.shape[1]
+    return BlockResult(
+        final_state=final[:K].copy(),
+        final_time=float(prep.time[prep.last_step]),
+        time=prep.time[out_steps],
+        step=out_steps,
+        profiles=np.ascontiguousarray(prof.transpose(2, 0, 1)[:K]),
+        quantities=QUANTITIES[:n_q],
+        units=UNITS[:n_q],
+        status=status[:K].copy(),
+    )

@@ -1,0 +1,189 @@
+"""The engine: one Dask graph of block tasks per iteration; only small scores come back.
+
+Worker side, :func:`run_block` draws a block's cases from their own streams, integrates them
+(:func:`instar_dask.reconstruct.reconstruct_block`), reconstructs the atmosphere, scores them
+against the redundant data and writes the block into the run store. Client side,
+:func:`run_iteration` submits the missing blocks (resume skips flagged ones), waits with a
+progress bar, and returns when every block of the iteration is stored.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass, field
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+
+from instar_dask.downselect import LandingSite
+from instar_dask.sampling import ExtraParameter, Gaussian, draw_cases
+
+STATUS_CODES = {0: "ok", 1: "non-finite state", 2: "atmosphere out of table", 3: "atmosphere did not converge"}
+CRASH_ENV = "INSTAR_DASK_FAULT_INJECT"  # "<iteration>:<block>:<marker file>": os._exit once (tests)
+
+
+@dataclass(frozen=True)
+class Inputs:
+    """What a task needs to rebuild the shared inputs once per worker (by path + digest)."""
+
+    flight_path: str
+    flight_digest: str
+    aerodb_path: str
+    coarse_factor: int
+    coast_window: tuple[float, float] | None
+    end_time: float
+    output_cadence_s: float
+    output_extra_times: tuple[float, ...]
+    atmosphere_window: tuple[float, float] | None
+    mach_tolerance: float
+    max_iterations: int
+
+
+@dataclass(frozen=True)
+class BlockSpec:
+    inputs: Inputs
+    cube: str
+    flag_dir: str
+    iteration: int
+    block: int
+    start: int
+    stop: int
+    seed: int
+    gauss: Gaussian
+    extras: tuple[ExtraParameter, ...]
+    coefficients: tuple[float, float, float, float]
+    constraint: LandingSite
+    keep_profiles: str  # "valid", "all", "none"
+    atm_base: tuple[float, ...] = field(default=())  # default per-case atmosphere params
+
+
+@lru_cache(maxsize=2)
+def worker_context(inputs: Inputs):
+    """The flight's IMU on the integration nodes, the C_A table and the mass schedule; built
+    once per worker process (the IMU record reaches each worker once)."""
+    from instar_dask.aerodb import load_aerodb
+    from instar_dask.flight import event_times, imu_record, load_flight
+    from instar_dask.reconstruct import AtmosphereSetup, StepSchedule, prepare_imu
+
+    tree = load_flight(inputs.flight_path)
+    rec = imu_record(tree)
+    sched = StepSchedule(inputs.coarse_factor, inputs.coast_window)
+    prep = prepare_imu(rec, sched, end_time=inputs.end_time)
+    from instar_dask.core.navigation import output_steps
+
+    steps = output_steps(rec.time[: prep.last_step + 1], inputs.output_cadence_s,
+                         tuple(event_times(tree).values()) + inputs.output_extra_times)
+    atm = None
+    if inputs.atmosphere_window is not None:
+        aero = load_aerodb(inputs.aerodb_path)
+        atm = AtmosphereSetup(
+            window_s=inputs.atmosphere_window, ca_mach=aero.mach, ca_alpha_total=aero.alpha_t,
+            ca_table=aero.ca, mass_time_s=np.asarray(tree["mass_time"].values, float),
+            mass_kg=np.asarray(tree["mass"].values, float),
+            reference_area_m2=float(tree["reference_area"]), mach_tol=inputs.mach_tolerance,
+            max_iter=inputs.max_iterations)
+    return prep, steps, atm
+
+
+def status_code(status: np.ndarray, names: tuple[str, ...]) -> np.ndarray:
+    """One code per case (STATUS_CODES) from the kernel's per-case status counts."""
+    col = {n: i for i, n in enumerate(names)}
+    code = np.zeros(status.shape[0], dtype=np.int8)
+    code[status[:, col["atm_not_converged"]] > 0] = 3 if "atm_not_converged" in col else 0
+    code[status[:, col["atm_out_of_table"]] > 0] = 2
+    code[status[:, col["nonfinite_state"]] > 0] = 1
+    return code
+
+
+def _maybe_crash(spec: BlockSpec) -> None:
+    inject = os.environ.get(CRASH_ENV)
+    if not inject:
+        return
+    k, b, marker = inject.split(":", 2)
+    if int(k) == spec.iteration and int(b) == spec.block and not Path(marker).exists():
+        Path(marker).touch()
+        os._exit(1)  # a worker dying mid-task, once
+
+
+def compute_block(spec: BlockSpec, cases: np.ndarray):
+    """Draw and reconstruct the given cases: (draws, BlockResult, Score) — no I/O."""
+    from instar_dask.reconstruct import reconstruct_block
+
+    prep, steps, atm = worker_context(spec.inputs)
+    d = draw_cases(spec.gauss, spec.extras, spec.seed, spec.iteration, cases)
+    atm_par = None
+    if atm is not None:
+        from instar_dask.pipeline import atmosphere_params
+
+        atm_par = atmosphere_params(spec.extras, spec.atm_base, d.params[:, 24:])
+    res = reconstruct_block(prep, d.params[:, :9], d.params[:, 9:24], coefficients=spec.coefficients,
+                            output_steps=steps, atmosphere=atm, atm_params=atm_par)
+    score = spec.constraint.score({"landing_position_M": res.final_state[:, :3]}, d.accept_u)
+    return d, res, score
+
+
+def run_block(spec: BlockSpec) -> dict:
+    """Task: compute one block, write it into the store, return its small scores."""
+    from instar_dask import store
+
+    t0 = time.perf_counter()
+    _maybe_crash(spec)
+    cases = np.arange(spec.start, spec.stop)
+    d, res, score = compute_block(spec, cases)
+    t1 = time.perf_counter()
+    code = status_code(res.status, res.status_names)
+    valid = score.valid & (code != 1)  # a non-finite trajectory is never valid
+    data = {
+        "cases/params": d.params,
+        "cases/valid": valid.astype(np.int8),
+        "cases/status": code,
+        "cases/status_counts": res.status.astype(np.int64),
+        "cases/final_state": res.final_state,
+        "cases/landing_residual": score.residual,
+        "cases/landing_residual_site": spec.constraint.measurement_space(score.residual),
+        "cases/distance": score.distance_m,
+        "cases/likelihood": score.likelihood,
+    }
+    keep = valid if spec.keep_profiles == "valid" else np.ones_like(valid) if spec.keep_profiles == "all" else None
+    if keep is not None and keep.any():
+        prof = np.where(keep[:, None, None], res.profiles, np.nan)
+        for j, q in enumerate(res.quantities):
+            data[f"profiles/{q}"] = prof[:, :, j]
+    store.write_block(spec.cube, spec.iteration, spec.start, data, spec.flag_dir, spec.block)
+    return {"block": spec.block, "n": int(cases.size), "valid": int(valid.sum()),
+            "compute_s": t1 - t0, "task_s": time.perf_counter() - t0}
+
+
+def run_nominal(spec: BlockSpec, mean: np.ndarray) -> dict:
+    """Task: integrate the undispersed nominal (parameters = mean) and score it."""
+    from instar_dask.reconstruct import reconstruct_block
+
+    prep, steps, atm = worker_context(spec.inputs)
+    x = np.asarray(mean, float)[None, :]
+    atm_par = np.asarray(spec.atm_base, float)[None, :] if atm is not None else None
+    res = reconstruct_block(prep, x[:, :9], x[:, 9:24], coefficients=spec.coefficients, output_steps=steps,
+                            atmosphere=atm, atm_params=atm_par)
+    score = spec.constraint.score({"landing_position_M": res.final_state[:, :3]}, np.zeros(1))
+    return {"distance_m": float(score.distance_m[0]), "residual_m": score.residual[0].tolist(),
+            "final_state": res.final_state[0].tolist()}
+
+
+def run_iteration(client, specs: list[BlockSpec], *, nominal_mean=None, progress=None, label=""):
+    """Submit the blocks (and the nominal), wait for all; returns (block results, nominal)."""
+    from distributed import as_completed
+
+    from instar_dask.progress import Progress
+
+    futures = [client.submit(run_block, s, retries=1, pure=False) for s in specs]
+    nominal_f = None
+    if nominal_mean is not None and specs:
+        nominal_f = client.submit(run_nominal, specs[0], nominal_mean, pure=False)
+    out = []
+    with Progress(max(len(futures), 1), label, enabled=progress) as bar:
+        for f in as_completed(futures):
+            out.append(f.result())
+            bar.advance(1)
+    nominal = nominal_f.result() if nominal_f is not None else None
+    return out, nominal

@@ -1,0 +1,145 @@
+"""Dispersions of the Monte Carlo cases (method.md §6, eq. 4.22-4.23) and per-case streams.
+
+A case's parameter vector is the 9 initial-state parameters (r, v, 3-2-1 Euler angles), the
+15 IMU errors, and any extra dispersed inputs. The Gaussian part is drawn by
+eigendecomposition of its covariance, x = mu + V (sqrt(d) * z), which honours correlations and
+accepts singular (PSD) covariances; other parts come from any ``scipy.stats`` distribution by
+inverse CDF of a uniform draw. Every case draws from its own stream,
+``SeedSequence(seed, spawn_key=(iteration, case))``, so a case's numbers depend only on
+(seed, iteration, case index): never on workers, blocks or task order.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from instar_dask.errors import CovarianceError
+from instar_dask.schema import STATE_NAMES, STATE_UNITS
+
+IMU_NAMES = ("b_ax", "b_ay", "b_az", "s_ax", "s_ay", "s_az", "b_wx", "b_wy", "b_wz",
+             "s_wx", "s_wy", "s_wz", "phi_x", "phi_y", "phi_z")
+IMU_UNITS = ("m s-2",) * 3 + ("1",) * 3 + ("rad s-1",) * 3 + ("1",) * 3 + ("rad",) * 3
+TRAJECTORY_NAMES = STATE_NAMES + IMU_NAMES
+TRAJECTORY_UNITS = STATE_UNITS + IMU_UNITS
+N_TRAJECTORY = len(TRAJECTORY_NAMES)  # 24
+
+
+def case_rng(seed: int, iteration: int, case: int) -> np.random.Generator:
+    """The random stream of one case: depends only on (seed, iteration, case index)."""
+    return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(iteration, case)))
+
+
+@dataclass(frozen=True)
+class Gaussian:
+    """N(mean, cov) drawn as mean + V (sqrt(d) z) with cov = V diag(d) V^T (eq. 4.22-4.23)."""
+
+    mean: np.ndarray  # (p,)
+    cov: np.ndarray  # (p, p)
+    names: tuple[str, ...] = ()
+    V: np.ndarray = field(init=False, repr=False)
+    sqrt_d: np.ndarray = field(init=False, repr=False)
+
+    def __post_init__(self):
+        mean = np.asarray(self.mean, dtype=float)
+        cov = np.asarray(self.cov, dtype=float)
+        object.__setattr__(self, "mean", mean)
+        object.__setattr__(self, "cov", cov)
+        p = mean.size
+        if cov.shape != (p, p):
+            raise CovarianceError(f"dispersion covariance has shape {cov.shape}, expected ({p}, {p})")
+        if not np.all(np.isfinite(cov)):
+            raise CovarianceError(f"dispersion covariance has {int((~np.isfinite(cov)).sum())} non-finite entries")
+        scale = np.sqrt(np.abs(np.outer(np.diag(cov), np.diag(cov))))
+        scale[scale == 0] = 1.0
+        asym = np.abs(cov - cov.T) / scale
+        if asym.max() > 1e-9:
+            i, j = np.unravel_index(np.argmax(asym), asym.shape)
+            raise CovarianceError(f"dispersion covariance is not symmetric at [{self._name(i)}, {self._name(j)}]: "
+                                  f"{cov[i, j]:.6g} vs {cov[j, i]:.6g}")
+        d, V = np.linalg.eigh(0.5 * (cov + cov.T))
+        tol = 1e-10 * max(d.max(), 0.0)
+        if d.min() < -tol:
+            k = int(np.argmin(d))
+            worst = int(np.argmax(np.abs(V[:, k])))
+            raise CovarianceError(
+                f"dispersion covariance is not positive semi-definite: smallest eigenvalue {d.min():.6g} "
+                f"(largest {d.max():.6g}), mostly along {self._name(worst)}; check correlations and units")
+        object.__setattr__(self, "V", V)
+        object.__setattr__(self, "sqrt_d", np.sqrt(np.clip(d, 0.0, None)))
+
+    def _name(self, i):
+        return self.names[i] if i < len(self.names) else str(i)
+
+    def transform(self, z: np.ndarray) -> np.ndarray:
+        """Samples (n, p) from standard normals z (n, p), row by row.
+
+        Each row is computed by the same elementwise operations whatever n is (a BLAS matrix
+        product would round differently for different batch sizes, breaking method.md §10).
+        """
+        z = np.atleast_2d(z)
+        out = np.empty_like(z)
+        for i in range(z.shape[0]):
+            out[i] = self.mean + (self.V * (self.sqrt_d * z[i])).sum(axis=1)
+        return out
+
+
+@dataclass(frozen=True)
+class ExtraParameter:
+    """A non-Gaussian dispersed input drawn by inverse CDF of a scipy.stats distribution."""
+
+    name: str
+    units: str
+    distribution: str = "norm"
+    args: tuple[float, ...] = ()
+    loc: float = 0.0
+    scale: float = 1.0
+
+    def ppf(self, u: np.ndarray) -> np.ndarray:
+        import scipy.stats
+
+        dist = getattr(scipy.stats, self.distribution, None)
+        if dist is None or not hasattr(dist, "ppf"):
+            from instar_dask.errors import ConfigError
+
+            raise ConfigError(f"{self.name}: {self.distribution!r} is not a scipy.stats distribution")
+        return dist(*self.args, loc=self.loc, scale=self.scale).ppf(u)
+
+
+@dataclass(frozen=True)
+class CaseDraws:
+    """Realised parameters of a block of cases."""
+
+    cases: np.ndarray  # (n,) global case indices
+    params: np.ndarray  # (n, p) trajectory (Gaussian) parameters then extras
+    accept_u: np.ndarray  # (n,) a uniform per case, for stochastic (Gaussian) acceptance
+
+
+def draw_cases(gauss: Gaussian, extras: tuple[ExtraParameter, ...], seed: int, iteration: int,
+               cases: np.ndarray) -> CaseDraws:
+    """Draw the given global case indices of an iteration (any subset, any order: same numbers)."""
+    cases = np.asarray(cases, dtype=np.int64)
+    p = gauss.mean.size
+    z = np.empty((cases.size, p))
+    u = np.empty((cases.size, len(extras)))
+    acc = np.empty(cases.size)
+    for k, c in enumerate(cases):
+        rng = case_rng(seed, iteration, int(c))
+        z[k] = rng.standard_normal(p)
+        acc[k] = rng.random()
+        u[k] = rng.random(len(extras))  # last: adding extras never changes the draws above
+    cols = [gauss.transform(z)] + [e.ppf(u[:, j])[:, None] for j, e in enumerate(extras)]
+    return CaseDraws(cases, np.hstack(cols), acc)
+
+
+def apriori_gaussian(apriori_state: np.ndarray, state_cov: np.ndarray, imu_sigma: np.ndarray, *,
+                     disperse_state: bool = True, disperse_imu: bool = True) -> Gaussian:
+    """Iteration-0 dispersion of the 24 trajectory parameters: block-diag(state cov, IMU sigma^2)."""
+    cov = np.zeros((N_TRAJECTORY, N_TRAJECTORY))
+    if disperse_state:
+        cov[:9, :9] = state_cov
+    if disperse_imu:
+        cov[9:, 9:] = np.diag(np.asarray(imu_sigma) ** 2)
+    mean = np.concatenate([apriori_state, np.zeros(15)])
+    return Gaussian(mean, cov, TRAJECTORY_NAMES)

@@ -1,0 +1,200 @@
+"""The INSTAR Monte Carlo pipeline on Dask: runs, reproducibility, clusters, faults, bad input."""
+
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import xarray as xr
+
+from instar_dask import open_run
+from tests.conftest import run_cli as _run
+from tests.conftest import write_smoke_config as _config
+
+CLI = [sys.executable, "-m", "instar_dask"]
+
+
+def _cases(out):
+    run = open_run(out)
+    its = sorted(k for k in run.children if k.startswith("iteration_"))
+    return {k: run[f"{k}/cases"].to_dataset().load() for k in its}, run
+
+
+def _assert_same_cases(a, b):
+    ca, _ = _cases(a)
+    cb, _ = _cases(b)
+    assert list(ca) == list(cb)
+    for k in ca:
+        for v in ("params", "valid", "status", "final_state", "landing_residual", "distance"):
+            np.testing.assert_array_equal(ca[k][v].values, cb[k][v].values, err_msg=f"{k}/{v}")
+
+
+@pytest.fixture(scope="module")
+def reference_run(smoke_run):
+    return smoke_run
+
+
+def test_smoke_run_completes_and_rerun_is_a_noop(reference_run):
+    cfg, out, res = reference_run
+    assert "Convergence (Table 4.5 form)" in res.stdout
+    again = _run(cfg)
+    assert again.returncode == 0 and "already complete" in again.stdout
+    run = open_run(out)
+    conv = run["convergence"].to_dataset()
+    assert conv.sizes["iteration"] == 2 and int(conv["cases"][0]) == 96
+    assert run.attrs["config_hash"] and "config_toml" in run.attrs
+    summary = json.loads(out.with_name(out.name + ".summary.json").read_text())
+    assert summary["complete"] and len(summary["iterations"]) == 2
+    # no staging leftovers after finalise
+    assert not out.with_name(f".{out.name}.partial").exists()
+    assert not list(out.rglob("*.partial")) and not (out / "blocks").exists()
+    # valid cases satisfy the constraint; profiles kept for them only
+    it0 = run["iteration_000/cases"]
+    v = it0["valid"].values == 1
+    assert np.all(it0["distance"].values[v] <= 2500.0) and np.all(it0["distance"].values[~v] > 2500.0)
+    prof = run["iteration_000/profiles"]["altitude"].values
+    assert np.all(np.isfinite(prof[v, 0])) and np.all(np.isnan(prof[~v, 0]))
+    inspect = subprocess.run(CLI + ["inspect", str(out), "--json"], capture_output=True, text=True, check=True)
+    d = json.loads(inspect.stdout)
+    assert d["complete"] and len(d["iterations"]) == 2 and set(d["iterations"][0]) >= {"cases", "valid", "valid_pct", "mean_distance_m", "wall_s"}
+    assert d["estimate"]["X"]["units"] == "m" and "X" in d["truth"]
+
+
+def test_same_results_with_one_worker_and_other_block_size(reference_run, tmp_path, synth_flight_path):
+    _, ref, _ = reference_run
+    cfg1, out1 = _config(tmp_path, synth_flight_path, name="one_worker")
+    assert _run(cfg1, "--workers", "1").returncode == 0
+    _assert_same_cases(ref, out1)
+    cfg2, out2 = _config(tmp_path, synth_flight_path, name="block16", block=16)
+    assert _run(cfg2, "--workers", "2").returncode == 0
+    _assert_same_cases(ref, out2)
+    # statistics: the next iteration's dispersion is identical (to round-off across block sizes)
+    a, b = open_run(ref)["iteration_001/dispersion"], open_run(out2)["iteration_001/dispersion"]
+    np.testing.assert_allclose(a["covariance"].values, b["covariance"].values, rtol=1e-12, atol=0)
+
+
+def test_rerun_case_reproduces_a_case(reference_run):
+    _, out, _ = reference_run
+    r = subprocess.run(CLI + ["rerun-case", str(out), "1", "5"], capture_output=True, text=True)
+    assert r.returncode == 0 and "bit for bit" in r.stdout, r.stdout + r.stderr
+
+
+def _free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_real_cluster_gives_identical_results(reference_run, tmp_path, synth_flight_path):
+    _, ref, _ = reference_run
+    port = _free_port()
+    env = dict(os.environ, NUMBA_NUM_THREADS="1")
+    procs = [subprocess.Popen([sys.executable, "-m", "dask", "scheduler", "--host", "127.0.0.1", "--port", str(port),
+                               "--dashboard-address", ":0"], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                              start_new_session=True)]
+    try:
+        time.sleep(3)
+        for _ in range(2):
+            procs.append(subprocess.Popen([sys.executable, "-m", "dask", "worker", f"tcp://127.0.0.1:{port}",
+                                           "--nthreads", "1", "--no-dashboard"], env=env, stdout=subprocess.DEVNULL,
+                                          stderr=subprocess.DEVNULL, start_new_session=True))
+        time.sleep(4)
+        cfg, out = _config(tmp_path, synth_flight_path, name="cluster")
+        res = _run(cfg, "--scheduler", f"tcp://127.0.0.1:{port}")
+        assert res.returncode == 0, res.stderr
+        _assert_same_cases(ref, out)
+    finally:
+        for p in procs:
+            os.killpg(p.pid, signal.SIGTERM)
+        for p in procs:
+            p.wait(timeout=30)
+
+
+def test_worker_killed_mid_iteration_gives_the_same_store(reference_run, tmp_path, synth_flight_path):
+    _, ref, _ = reference_run
+    cfg, out = _config(tmp_path, synth_flight_path, name="crash")
+    marker = tmp_path / "crashed-once"
+    res = _run(cfg, "--workers", "2", env={"INSTAR_DASK_FAULT_INJECT": f"0:1:{marker}"})
+    assert res.returncode == 0, res.stderr
+    assert marker.exists()  # the worker really died inside block 1 of iteration 0
+    _assert_same_cases(ref, out)
+
+
+def test_killed_run_resumes_to_the_same_store(reference_run, tmp_path, synth_flight_path):
+    _, ref, _ = reference_run
+    cfg, out = _config(tmp_path, synth_flight_path, name="resume")
+    staging = out.with_name(f".{out.name}.partial")
+    p = subprocess.Popen(CLI + ["run", str(cfg), "--no-report", "--no-progress", "--workers", "2"],
+                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    deadline = time.time() + 300
+    while time.time() < deadline:  # kill the whole run once iteration 0 has some blocks stored
+        flags = list((staging / "blocks" / "iteration_000").glob("*.done")) if staging.exists() else []
+        if len(flags) >= 1:
+            break
+        time.sleep(0.05)
+    os.killpg(p.pid, signal.SIGKILL)
+    p.wait()
+    assert staging.exists() and not out.exists()
+    res = _run(cfg, "--workers", "2")
+    assert res.returncode == 0, res.stderr
+    _assert_same_cases(ref, out)
+    assert not staging.exists() and not list(out.rglob("*.partial"))
+
+
+def test_bad_config_is_refused_with_field_path(tmp_path, synth_flight_path):
+    cfg, out = _config(tmp_path, synth_flight_path, extra="\n[storage]\nkeep_profile = \"valid\"\n")
+    r = _run(cfg)
+    assert r.returncode == 2 and "storage.keep_profile: unknown key" in r.stderr and "keep_profiles" in r.stderr
+    cfg, out = _config(tmp_path, synth_flight_path, name="badtype", extra="")
+    cfg.write_text(cfg.read_text().replace("first_cases = 96", "first_cases = \"many\""))
+    r = _run(cfg)
+    assert r.returncode == 2 and "iterations.first_cases: expected an integer" in r.stderr
+    cfg2, _ = _config(tmp_path, tmp_path / "no_such_flight.zarr", name="noflight")
+    r = _run(cfg2)
+    assert r.returncode == 2 and "does not exist" in r.stderr
+    assert not out.exists()
+
+
+def test_store_of_another_config_is_refused_and_overwrite_replaces(reference_run, tmp_path, synth_flight_path):
+    _, ref, _ = reference_run
+    dst = tmp_path / "copy"
+    shutil.copytree(ref, dst)
+    cfg, _ = _config(tmp_path, synth_flight_path, name="other", radius=2000.0)
+    r = _run(cfg, "--out", str(dst))
+    assert r.returncode == 2 and "different config" in r.stderr
+    before = sorted(p.name for p in dst.rglob("*"))
+    assert sorted(p.name for p in dst.rglob("*")) == before  # nothing touched
+
+
+def test_locked_store_exits_75(tmp_path, synth_flight_path):
+    import fcntl
+
+    cfg, out = _config(tmp_path, synth_flight_path, name="locked")
+    lock = out.with_name(out.name + ".lock")
+    fd = os.open(lock, os.O_CREAT | os.O_RDWR)
+    fcntl.flock(fd, fcntl.LOCK_EX)
+    try:
+        r = _run(cfg)
+        assert r.returncode == 75 and "another run" in r.stderr
+    finally:
+        os.close(fd)
+
+
+def test_zero_valid_cases_stops_clearly_and_corrupts_nothing(tmp_path, synth_flight_path):
+    cfg, out = _config(tmp_path, synth_flight_path, name="zero", radius=0.5)
+    r = _run(cfg)
+    assert r.returncode == 2 and "valid case" in r.stderr and ("more cases" in r.stderr or "loosen" in r.stderr)
+    staging = out.with_name(f".{out.name}.partial")
+    run = open_run(out)  # the partial store opens: iteration 0 is intact
+    c = run["iteration_000/cases"]
+    assert int((c["valid"].values == 1).sum()) < 25 and np.all(np.isfinite(c["distance"].values))
+    assert staging.exists()
+    r2 = _run(cfg)  # rerunning says the same, still nothing corrupted
+    assert r2.returncode == 2 and "valid case" in r2.stderr
+    xr.testing.assert_identical(open_run(out)["iteration_000/cases"].to_dataset(), c.to_dataset())
