@@ -167,10 +167,17 @@ def measure_clock_ghz(vendor: str = "AuthenticAMD", repeats: int = 40) -> tuple[
 
 # --- flop count ---------------------------------------------------------------------------------
 class _Flop:
-    """A float that counts the arithmetic done on it."""
+    """A float that counts the arithmetic done on it.
+
+    ``counts`` has every operation as written; ``unique`` counts an operation on the same
+    operands once (what the compiler's common-subexpression elimination leaves, e.g. the
+    state differences shared by the predictor and the corrector).
+    """
 
     __slots__ = ("v",)
     counts: Counter = Counter()
+    unique: Counter = Counter()
+    seen: dict = {}
 
     def __init__(self, v):
         self.v = float(v)
@@ -179,33 +186,42 @@ class _Flop:
     def _val(x):
         return x.v if isinstance(x, _Flop) else float(x)
 
-    def _op(self, kind, v):
+    def _op(self, kind, other, v, commutative=False, reverse=False):
         _Flop.counts[kind] += 1
+        a, b = (other, self) if reverse else (self, other)
+        ka = id(a) if isinstance(a, _Flop) else ("c", float(a))
+        kb = id(b) if isinstance(b, _Flop) else ("c", float(b))
+        if commutative and str(ka) > str(kb):
+            ka, kb = kb, ka
+        key = (kind, ka, kb)
+        if key not in _Flop.seen:
+            _Flop.seen[key] = (a, b)  # keep the operands alive: their ids stay unique
+            _Flop.unique[kind] += 1
         return _Flop(v)
 
     def __add__(self, o):
-        return self._op("add", self.v + self._val(o))
+        return self._op("add", o, self.v + self._val(o), True)
 
     def __radd__(self, o):
-        return self._op("add", self._val(o) + self.v)
+        return self._op("add", o, self._val(o) + self.v, True, True)
 
     def __sub__(self, o):
-        return self._op("sub", self.v - self._val(o))
+        return self._op("sub", o, self.v - self._val(o))
 
     def __rsub__(self, o):
-        return self._op("sub", self._val(o) - self.v)
+        return self._op("sub", o, self._val(o) - self.v, False, True)
 
     def __mul__(self, o):
-        return self._op("mul", self.v * self._val(o))
+        return self._op("mul", o, self.v * self._val(o), True)
 
     def __rmul__(self, o):
-        return self._op("mul", self._val(o) * self.v)
+        return self._op("mul", o, self._val(o) * self.v, True, True)
 
     def __truediv__(self, o):
-        return self._op("div", self.v / self._val(o))
+        return self._op("div", o, self.v / self._val(o))
 
     def __rtruediv__(self, o):
-        return self._op("div", self._val(o) / self.v)
+        return self._op("div", o, self._val(o) / self.v, False, True)
 
     def __neg__(self):
         _Flop.counts["neg"] += 1
@@ -228,6 +244,7 @@ class _FlopMath:
     @staticmethod
     def sqrt(x):
         _Flop.counts["sqrt"] += 1
+        _Flop.unique["sqrt"] += 1
         return _Flop(math.sqrt(x.v if isinstance(x, _Flop) else x))
 
 
@@ -248,7 +265,11 @@ def _python_version(fn, memo):
 
 
 def count_step_flops() -> dict:
-    """Arithmetic of one navigation step (the kernel's P-E-C-E step function), by kind."""
+    """Arithmetic of one navigation step (the kernel's P-E-C-E step function), by kind.
+
+    Returns the counts after common-subexpression elimination (what runs) plus
+    ``flops_as_written`` (every operation in the source).
+    """
     from instar_dask.core import navigation as nav
     from instar_dask.core.imu import imu_coefficients
     from instar_dask.core.integrator import hamming_coefficients, scaled_coefficients
@@ -263,10 +284,17 @@ def count_step_flops() -> dict:
     y = tuple(_Flop(x) for x in [3.4e6, 1e5, -1e5, 1e3, -4e3, 10.0, *q])
     f = tuple(_Flop(x) for x in rng.normal(size=7))
     im = tuple(_Flop(x) for x in rng.normal(size=9))
-    _Flop.counts = Counter()
-    step(S, c, y, y, y, f, f, f, im, (0.0, 0.0, 0.0), False)
-    k = dict(_Flop.counts)
-    k["flops"] = k.get("add", 0) + k.get("sub", 0) + k.get("mul", 0) + k.get("div", 0) + k.get("sqrt", 0)
+    y1 = tuple(_Flop(x.v) for x in y)
+    y2 = tuple(_Flop(x.v) for x in y)
+    f1 = tuple(_Flop(x.v) for x in f)
+    f2 = tuple(_Flop(x.v) for x in f)
+    _Flop.counts, _Flop.unique, _Flop.seen = Counter(), Counter(), {}
+    step(S, c, y, y1, y2, f, f1, f2, im, (0.0, 0.0, 0.0), False)
+    kinds = ("add", "sub", "mul", "div", "sqrt")
+    k = {kind: _Flop.unique.get(kind, 0) for kind in kinds}
+    k["flops"] = sum(k.values())
+    k["flops_as_written"] = sum(_Flop.counts.get(kind, 0) for kind in kinds)
+    _Flop.seen = {}
     return k
 
 
@@ -474,7 +502,8 @@ def run_bench(imu=None, cases: int = 256, seconds_budget: float = 40.0, *, numpy
         "fma_flops_per_cycle": info["fma_flops_per_cycle"],
         "peak_gflops_per_core": peak,
         "flops_per_step": fl["flops"],
-        "flop_breakdown": {k: v for k, v in fl.items() if k != "flops"},
+        "flops_per_step_as_written": fl["flops_as_written"],
+        "flop_breakdown": {k: fl[k] for k in ("mul", "add", "sub", "div", "sqrt")},
         "cases": K,
         "steps": steps,
         "ns_per_case_step": ns1,
@@ -504,8 +533,9 @@ def format_bench(d: dict) -> str:
         f"CPU           {d['cpu']}, {d['cores']} cores, {d['vector']}",
         f"clock         {d['clock_ghz']:.2f} GHz ({d['clock_source']}; lscpu max MHz: {d['max_mhz_lscpu']})",
         f"peak          {d['peak_gflops_per_core']:.1f} GFLOP/s per core ({d['fma_flops_per_cycle']} flops/cycle)",
-        f"flops/step    {d['flops_per_step']} (mul {fb.get('mul', 0)}, add {fb.get('add', 0)}, "
-        f"sub {fb.get('sub', 0)}, div {fb.get('div', 0)}, sqrt {fb.get('sqrt', 0)})",
+        f"flops/step    {d['flops_per_step']} (mul {fb['mul']}, add {fb['add']}, sub {fb['sub']}, "
+        f"div {fb['div']}, sqrt {fb['sqrt']}; {d['flops_per_step_as_written']} as written, before "
+        "common subexpressions)",
         f"workload      {d['cases']} cases x {d['steps']} steps per call",
         f"kernel        {d['ns_per_case_step']:.2f} ns per case-step on 1 core "
         f"({d['gflops_per_core']:.1f} GFLOP/s, {100 * d['fma_peak_fraction']:.0f} % of FMA peak)",

@@ -271,3 +271,42 @@ def report(run_dir, out):
 
     path = write_report(Path(run_dir), Path(out) if out else Path(run_dir) / "report")
     click.echo(f"report: {path}")
+
+
+@main.command()
+@click.argument("flight", type=click.Path())
+@click.option("--out", type=click.Path(), default=None, help="Write the reconstruction (Zarr) here.")
+@click.option("--coast-step", default=0.0, show_default=True, type=float,
+              help="Coarse step [s] in the exo-atmospheric coast (0: the IMU step throughout).")
+@click.option("--no-atmosphere", is_flag=True, help="Trajectory only.")
+@click.option("--overwrite", is_flag=True, help="Replace OUT if it exists.")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+def reconstruct(flight, out, coast_step, no_atmosphere, overwrite, as_json):
+    """Nominal reconstruction of FLIGHT: the a-priori case, trajectory and atmosphere.
+
+    Prints the landing-site miss (computed - reference, MCMF, and its magnitude), the model
+    being the dissertation's Table 4.3 (MSL: 923.974 m).
+    """
+    from pathlib import Path
+
+    from instar_dask.nominal import reconstruct_nominal
+    from instar_dask.store import write_dataset_atomic
+
+    if out and Path(out).exists() and not overwrite:
+        raise FileExistsError(f"{out} exists; pass --overwrite to replace it")
+    r = reconstruct_nominal(flight, coast_step_s=coast_step, atmosphere=not no_atmosphere)
+    if out:
+        write_dataset_atomic(r.dataset, out, overwrite=overwrite)
+    if as_json:
+        click.echo(json.dumps({"landing_miss_m": r.landing_miss_m,
+                               "landing_miss_xyz_m": [float(v) for v in r.landing_miss_xyz_m],
+                               "landing_miss_site_m": [float(v) for v in r.landing_miss_site_m]}))
+        return
+    dx, dy, dz = r.landing_miss_xyz_m
+    e, n, u = r.landing_miss_site_m
+    click.echo("Nominal landing-site miss (computed - reference, Table 4.3 form)")
+    click.echo(f"  MCMF   dX {dx:10.3f} m   dY {dy:10.3f} m   dZ {dz:10.3f} m")
+    click.echo(f"  site   East-longitude {e:10.3f} m   latitude {n:10.3f} m   radius {u:10.3f} m")
+    click.echo(f"  distance {r.landing_miss_m:.3f} m   (MSL flight, dissertation: 923.974 m)")
+    if out:
+        click.echo(f"wrote {out}")

@@ -197,6 +197,7 @@ def reconstruct_block(imu, initial_state, imu_errors, *, coefficients=None, outp
     output_steps : IMU grid indices of the outputs (default 1 Hz + ends; see
         ``navigation.output_steps``); snapped to the nearest integration node
     schedule : StepSchedule (default: the IMU step everywhere); ignored for a PreparedImu
+        (as is ``end_time``: they were fixed when it was prepared)
     atmosphere : AtmosphereSetup to reconstruct the atmosphere in its window
     atm_params : (K, 7) per-case [P0, mass offset, eps, A, f, phase, L] (ATM_PARAM_NAMES)
     end_time : last time of the arc [s after t0] (default: the last IMU sample)
@@ -206,15 +207,26 @@ def reconstruct_block(imu, initial_state, imu_errors, *, coefficients=None, outp
     if kernel not in ("batched", "reference"):
         raise ValueError(f"kernel must be 'batched' or 'reference', got {kernel!r}")
     C = _coefficients(coefficients)
-    prep = prepare_imu(imu, schedule, end_time=end_time, coefficients=C)
     x9 = np.atleast_2d(np.asarray(initial_state, dtype=float))
     p15 = np.atleast_2d(np.asarray(imu_errors, dtype=float))
     K = x9.shape[0]
-    if x9.shape != (K, 9) or p15.shape != (K, N_IMU_PARAMS):
-        raise ValueError(f"initial_state must be (K, 9) and imu_errors (K, 15) for the same K; "
+    if K < 1 or x9.shape != (K, 9) or p15.shape != (K, N_IMU_PARAMS):
+        raise ValueError(f"initial_state must be (K, 9) and imu_errors (K, 15) for the same K >= 1; "
                          f"got {x9.shape} and {p15.shape}")
     if not (np.all(np.isfinite(x9)) and np.all(np.isfinite(p15))):
         raise ValueError("initial_state and imu_errors must be finite")
+    par = None
+    if atmosphere is not None:
+        tables = check_tables(atmosphere.ca_mach, atmosphere.ca_alpha_total, atmosphere.ca_table,
+                              atmosphere.mass_time_s, atmosphere.mass_kg)
+        cfg = atmosphere.config()
+        if atm_params is None:
+            raise ValueError(f"atm_params (K, {N_ATM_PARAMS}) are required with an atmosphere: "
+                             f"columns {ATM_PARAM_NAMES}")
+        par = np.atleast_2d(np.asarray(atm_params, dtype=float))
+        if par.shape != (K, N_ATM_PARAMS) or not np.all(np.isfinite(par)):
+            raise ValueError(f"atm_params must be finite with shape ({K}, {N_ATM_PARAMS}), got {par.shape}")
+    prep = prepare_imu(imu, schedule, end_time=end_time, coefficients=C)
     nodes = prep.nodes
     steps = nav.output_steps(prep.time[prep.first_step:prep.last_step + 1]) + prep.first_step \
         if output_steps is None else np.asarray(output_steps, dtype=np.int64)
@@ -223,20 +235,11 @@ def reconstruct_block(imu, initial_state, imu_errors, *, coefficients=None, outp
     x0 = _pad(nav.initial_states(x9), kp)
     coef = _pad(imu_coefficients(p15, prep.imu_to_vehicle), kp)
     atm = None
-    par = None
     if atmosphere is not None:
-        mach, alpha, tab, mt, mk = check_tables(atmosphere.ca_mach, atmosphere.ca_alpha_total,
-                                                atmosphere.ca_table, atmosphere.mass_time_s,
-                                                atmosphere.mass_kg)
+        mach, alpha, tab, mt, mk = tables
         ts, te = atmosphere.window_s
         win = nav.window_nodes(nodes["node_time"], nodes["seg_nodes"], ts, te)
-        atm = (win, atmosphere.config(), mt, mk, mach, alpha, tab)
-        if atm_params is None:
-            raise ValueError(f"atm_params (K, {N_ATM_PARAMS}) are required with an atmosphere: "
-                             f"columns {ATM_PARAM_NAMES}")
-        par = np.atleast_2d(np.asarray(atm_params, dtype=float))
-        if par.shape != (K, N_ATM_PARAMS) or not np.all(np.isfinite(par)):
-            raise ValueError(f"atm_params must be finite with shape ({K}, {N_ATM_PARAMS}), got {par.shape}")
+        atm = (win, cfg, mt, mk, mach, alpha, tab)
         par = _pad(par, kp)
     if kernel == "batched":
         prof, final, status = nav.run_blocks(nodes, x0, coef, C, out_nodes, lever=prep.cm_lever_arm,

@@ -263,6 +263,23 @@ def write_block(cube: str | Path, k: int, start: int, data: dict, flag_dir: str 
     os.close(fd)
 
 
+def write_dataset_atomic(ds, path, *, overwrite: bool = False) -> Path:
+    """Write a Dataset to a new Zarr store at ``path`` (staged beside it, then renamed)."""
+    path = Path(path)
+    if path.exists() and not overwrite:
+        raise FileExistsError(f"{path} exists; pass --overwrite to replace it")
+    tmp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex[:8]}")
+    try:
+        ds.to_zarr(tmp, mode="w", consolidated=False)
+        if path.exists():
+            shutil.rmtree(path)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp)
+    return path
+
+
 def open_run(path):
     """The run at ``path`` (a run directory or its cube.zarr) as an :class:`xarray.DataTree`."""
     import xarray as xr

@@ -161,3 +161,13 @@ def smoke_run(tmp_path_factory, synth_flight_path):
 @pytest.fixture(scope="session")
 def smoke_run_path(smoke_run):
     return smoke_run[1]
+
+
+@pytest.fixture(scope="session")
+def noise_only_flight(tmp_path_factory):
+    """Seed 1 with IMU noise, random walk and quantisation but no bias/scale/misalignment."""
+    from instar_dask.flight import load_flight
+    from instar_dask.synth.generator import SynthSettings
+
+    s = SynthSettings(seed=1, imu_errors=False, meads_errors=False, landing_site_error=False, p0_error=False)
+    return load_flight(_flight(tmp_path_factory, "seed1_noise_only", s))

@@ -170,7 +170,7 @@ def truth_model(msl: MslData, s: SynthSettings, q_init: np.ndarray) -> TruthMode
     gp[att.G_OSC_FREQ:att.G_OSC_FREQ + 3] = [0.6, 1.1, 1.7]
     gp[att.G_PEND_AMP:att.G_PEND_AMP + 2] = np.array([3.0, 2.0]) * DEG
     gp[att.G_PEND_FREQ:att.G_PEND_FREQ + 2] = [0.25, 0.21]
-    gp[att.G_T_OSC] = ev["entry_interface"] - 20.0
+    gp[att.G_T_OSC] = ev["entry_interface"]  # oscillations only in the atmosphere: the coast sees slow slews only
     gp[att.G_LIFT_SIGN] = _lift_sign(vp, gp, atab, mtab, aparams, atable)
     return TruthModel(vp, gp, atab, mtab, aparams, atable, atm)
 

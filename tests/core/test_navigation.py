@@ -385,3 +385,18 @@ def test_a_restart_keeps_the_sensed_increments_of_a_noisy_imu(msl):
     d_raw = np.linalg.norm(raw[:, :3] - ref[:, :3], axis=1).max()
     assert d_fixed < 5e-3, d_fixed
     assert d_raw > 0.3, d_raw
+
+
+def test_junction_corrections_belong_to_their_coefficients():
+    n = 801
+    t = DT * np.arange(n)
+    sf, w = flight_like_imu(n)
+    segs, facs = nav.step_schedule(n, coarse_factor=4, coarse_steps=(0, 400))
+    nodes = nav.prepare_nodes(t, sf, w, DT, segs, facs)
+    assert np.all(nodes["seg_corr"][0] == 0) and np.any(nodes["seg_corr"][1] != 0)
+    x0 = np.tile(nav.initial_states(np.array([3.4e6, 0, 0, 0, 3e3, 0, 0.1, 0.2, 0.3])), (16, 1))
+    coef = imu_coefficients(np.zeros((16, 15)))
+    with pytest.raises(ValueError, match="junction corrections"):
+        nav.run_blocks(nodes, x0, coef, hamming_coefficients(0, 0, 0, 0), np.zeros(0, dtype=np.int64))
+    one = nav.prepare_nodes(t, sf, w, DT, *nav.step_schedule(n))
+    assert np.all(one["seg_corr"] == 0)
