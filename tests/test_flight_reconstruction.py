@@ -8,7 +8,12 @@ import pytest
 from click.testing import CliRunner
 
 from instar_dask.cli import main
-from instar_dask.core.atmosphere import ATM_QUANTITIES, atmosphere_config, atmosphere_params, reconstruct_atmosphere
+from instar_dask.core.atmosphere import (
+    ATM_QUANTITIES,
+    atmosphere_config,
+    atmosphere_params,
+    reconstruct_atmosphere,
+)
 from instar_dask.flight import event_times, imu_record
 from instar_dask.reconstruct import StepSchedule, reconstruct_block
 from instar_dask.synth import dynamics as dyn
