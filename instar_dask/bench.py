@@ -165,6 +165,50 @@ def measure_clock_ghz(vendor: str = "AuthenticAMD", repeats: int = 40) -> tuple[
     return 4 * n * lat / best / 1e9, lat
 
 
+def _mul_add_streams(n, y, a):
+    for _ in range(n):
+        for j in range(64):
+            a[j] = a[j] * 0.999999 + y
+    return a[0]
+
+
+def measure_fp_throughput(threads: int = 1, seconds: float = 0.3) -> float:
+    """Measured multiply + add throughput [GFLOP/s per thread] with ``threads`` threads busy.
+
+    64 independent multiply-add streams, compiled like the kernels (no fastmath: separate
+    vmulpd and vaddpd, i.e. at best 16 flops/cycle on Zen 4). With all threads busy it shows
+    whether the cores really have their own floating-point units (on a VM whose vCPUs share a
+    physical core, each thread gets half).
+    """
+    import numba
+
+    fn = numba.njit(cache=False, nogil=True)(_mul_add_streams)
+    fn(10, 1e-9, np.zeros(64))
+    n = 200_000
+    t = time.perf_counter()
+    fn(n, 1e-9, np.zeros(64))
+    n = max(n, int(n * seconds / max(time.perf_counter() - t, 1e-6) / 3))
+    rates = []
+    barrier = threading.Barrier(threads)
+
+    def work():
+        a = np.zeros(64)
+        barrier.wait()
+        best = math.inf
+        for _ in range(3):
+            t0 = time.perf_counter()
+            fn(n, 1e-9, a)
+            best = min(best, time.perf_counter() - t0)
+        rates.append(n * 128 / best / 1e9)
+
+    ths = [threading.Thread(target=work) for _ in range(threads)]
+    for th in ths:
+        th.start()
+    for th in ths:
+        th.join()
+    return float(np.mean(rates))
+
+
 # --- flop count ---------------------------------------------------------------------------------
 class _Flop:
     """A float that counts the arithmetic done on it.
@@ -439,9 +483,12 @@ def run_bench(imu=None, cases: int = 256, seconds_budget: float = 40.0, *, numpy
     from instar_dask.core.integrator import hamming_coefficients
 
     t_start = time.perf_counter()
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
     info = cpu_info()
     cores = info["cores"] if threads is None else int(threads)
     clock, lat = measure_clock_ghz(info["vendor"])
+    fp1 = measure_fp_throughput(1)
+    fp_all = measure_fp_throughput(cores) if cores > 1 else fp1
     imu = synthetic_imu() if imu is None else imu
     n = imu.time.size
     steps = n - 1
@@ -472,7 +519,8 @@ def run_bench(imu=None, cases: int = 256, seconds_budget: float = 40.0, *, numpy
     best = min(best, one)
     ns1 = best / (K * steps) * 1e9
     # all cores
-    wall = _time_threads(nodes, x0, coef, C, out_nodes, cores) if cores > 1 else best
+    wall = min(_time_threads(nodes, x0, coef, C, out_nodes, cores) for _ in range(max(2, repeats // 2))) \
+        if cores > 1 else best
     ns_all = wall / (K * steps) * 1e9  # per core: each thread ran K cases over the arc
     # NumPy reference on the same cases, shorter arc
     ns_np = math.inf
@@ -501,6 +549,8 @@ def run_bench(imu=None, cases: int = 256, seconds_budget: float = 40.0, *, numpy
         "max_mhz_lscpu": info["max_mhz"],
         "fma_flops_per_cycle": info["fma_flops_per_cycle"],
         "peak_gflops_per_core": peak,
+        "measured_mul_add_gflops_1_thread": fp1,
+        "measured_mul_add_gflops_per_thread_all_cores": fp_all,
         "flops_per_step": fl["flops"],
         "flops_per_step_as_written": fl["flops_as_written"],
         "flop_breakdown": {k: fl[k] for k in ("mul", "add", "sub", "div", "sqrt")},
@@ -514,6 +564,7 @@ def run_bench(imu=None, cases: int = 256, seconds_budget: float = 40.0, *, numpy
         "fma_peak_fraction_all_cores": gflops_all / peak,
         "cases_per_s": cores * 1e9 / (ns_all * ARC_STEPS),
         "projected_50k_s": MC_CASES * ARC_STEPS * ns_all * 1e-9 / cores,
+        "projected_50k_s_linear": MC_CASES * ARC_STEPS * ns1 * 1e-9 / cores,
         "numpy_ns_per_case_step": ns_np,
         "numpy_steps": m,
         "speedup_vs_numpy": ns_np / ns1,
@@ -521,7 +572,7 @@ def run_bench(imu=None, cases: int = 256, seconds_budget: float = 40.0, *, numpy
         "compile_s": compile_s,
         "compile_from_cache": cache_hits > 0,
         "bench_seconds": time.perf_counter() - t_start,
-        "load_average": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
+        "load_average": load,
         "python": sys.version.split()[0],
     }
 
@@ -532,7 +583,9 @@ def format_bench(d: dict) -> str:
     lines = [
         f"CPU           {d['cpu']}, {d['cores']} cores, {d['vector']}",
         f"clock         {d['clock_ghz']:.2f} GHz ({d['clock_source']}; lscpu max MHz: {d['max_mhz_lscpu']})",
-        f"peak          {d['peak_gflops_per_core']:.1f} GFLOP/s per core ({d['fma_flops_per_cycle']} flops/cycle)",
+        f"peak          {d['peak_gflops_per_core']:.1f} GFLOP/s per core ({d['fma_flops_per_cycle']} flops/cycle); "
+        f"measured mul+add streams: {d['measured_mul_add_gflops_1_thread']:.1f} GFLOP/s on 1 thread, "
+        f"{d['measured_mul_add_gflops_per_thread_all_cores']:.1f} per thread with {d['cores']} busy",
         f"flops/step    {d['flops_per_step']} (mul {fb['mul']}, add {fb['add']}, sub {fb['sub']}, "
         f"div {fb['div']}, sqrt {fb['sqrt']}; {d['flops_per_step_as_written']} as written, before "
         "common subexpressions)",
@@ -542,11 +595,13 @@ def format_bench(d: dict) -> str:
         f"all cores     {d['ns_per_case_step_all_cores']:.2f} ns per case-step per core "
         f"({100 * d['fma_peak_fraction_all_cores']:.0f} % of peak), {d['cases_per_s']:.0f} cases/s "
         f"for the {ARC_STEPS}-step arc",
-        f"50,000 cases  {d['projected_50k_s']:.0f} s projected on {d['cores']} cores",
+        f"50,000 cases  {d['projected_50k_s']:.0f} s projected on {d['cores']} cores as measured "
+        f"({d['projected_50k_s_linear']:.0f} s if the cores scaled linearly from the 1-core figure)",
         f"NumPy ref.    {d['numpy_ns_per_case_step']:.0f} ns per case-step ({d['numpy_steps']} steps, same cases): "
         f"kernel {d['speedup_vs_numpy']:.0f}x faster; positions agree to {d['numpy_agreement_m']:.1e} m",
         f"compile       {d['compile_s']:.1f} s ({'from cache' if d['compile_from_cache'] else 'cold'})",
-        f"bench time    {d['bench_seconds']:.1f} s (1-min load average {d['load_average']:.2f}: "
-        "other processes slow every figure)",
+        f"bench time    {d['bench_seconds']:.1f} s; 1-min load average "
+        f"{'n/a' if d['load_average'] is None else format(d['load_average'], '.2f')} at the start "
+        "(other processes on these cores slow every figure)",
     ]
     return "\n".join(lines)

@@ -310,3 +310,27 @@ def reconstruct(flight, out, coast_step, no_atmosphere, overwrite, as_json):
     click.echo(f"  distance {r.landing_miss_m:.3f} m   (MSL flight, dissertation: 923.974 m)")
     if out:
         click.echo(f"wrote {out}")
+
+
+@main.command()
+@click.option("--flight", type=click.Path(), default=None,
+              help="Time on this flight's IMU record (default: a synthetic MSL-like record).")
+@click.option("--cases", default=256, show_default=True, type=int, help="Cases per kernel call.")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+def bench(flight, cases, as_json):
+    """Time the batched navigation kernel on this machine (under a minute).
+
+    \b
+    Reports ns per case-step per core, cases/s, the projected time of a 50,000-case 982 s arc,
+    the fraction of the double-precision FMA peak (counted flops per step, measured clock and
+    vector width) and the speed-up over a NumPy batch reference run in the same invocation.
+    """
+    from instar_dask.bench import format_bench, run_bench
+
+    imu = None
+    if flight:
+        from instar_dask.flight import imu_record, load_flight
+
+        imu = imu_record(load_flight(flight))
+    d = run_bench(imu, cases=cases)
+    click.echo(json.dumps(d, default=str) if as_json else format_bench(d))
