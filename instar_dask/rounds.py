@@ -107,49 +107,65 @@ def _maybe_crash(spec: BlockSpec) -> None:
         os._exit(1)  # a worker dying mid-task, once
 
 
-def compute_block(spec: BlockSpec, cases: np.ndarray):
+def compute_block(spec: BlockSpec, cases: np.ndarray, *, atmosphere: bool = True):
     """Draw and reconstruct the given cases: (draws, BlockResult, Score) — no I/O."""
     from instar_dask.reconstruct import reconstruct_block
 
     prep, steps, atm = worker_context(spec.inputs)
     d = draw_cases(spec.gauss, spec.extras, spec.seed, spec.iteration, cases)
     atm_par = None
-    if atm is not None:
+    if atm is not None and atmosphere:
         from instar_dask.pipeline import atmosphere_params
 
         atm_par = atmosphere_params(spec.extras, spec.atm_base, d.params[:, 24:])
     res = reconstruct_block(prep, d.params[:, :9], d.params[:, 9:24], coefficients=spec.coefficients,
-                            output_steps=steps, atmosphere=atm, atm_params=atm_par)
+                            output_steps=steps, atmosphere=atm if atmosphere else None, atm_params=atm_par)
     score = spec.constraint.score({"landing_position_M": res.final_state[:, :3]}, d.accept_u)
     return d, res, score
 
 
 def run_block(spec: BlockSpec) -> dict:
-    """Task: compute one block, write it into the store, return its small scores."""
+    """Task: compute one block, write it into the store, return its small scores.
+
+    The trajectory of every case is integrated first (the atmosphere never feeds back into
+    it); the atmosphere is then reconstructed for the cases whose profiles are kept (by default
+    the valid ones), so a 50,000-case iteration with 0.1 % valid pays the atmosphere for 50.
+    """
     from instar_dask import store
 
     t0 = time.perf_counter()
     _maybe_crash(spec)
     cases = np.arange(spec.start, spec.stop)
-    d, res, score = compute_block(spec, cases)
-    t1 = time.perf_counter()
+    d, res, score = compute_block(spec, cases, atmosphere=False)
     code = status_code(res.status, res.status_names)
     valid = score.valid & (code != 1)  # a non-finite trajectory is never valid
+    keep = valid if spec.keep_profiles == "valid" else np.ones_like(valid) if spec.keep_profiles == "all" else None
+    status = res.status.astype(np.int64)
+    profiles, quantities = res.profiles, res.quantities
+    if keep is not None and keep.any() and spec.inputs.atmosphere_window is not None:
+        _, ra, _ = compute_block(spec, cases[keep], atmosphere=True)
+        if not np.array_equal(ra.final_state, res.final_state[keep]):
+            raise RuntimeError("trajectory changed when the atmosphere was added (kernel bug)")
+        profiles = np.full((cases.size,) + ra.profiles.shape[1:], np.nan)
+        profiles[keep] = ra.profiles
+        quantities = ra.quantities
+        status[keep] = ra.status
+        code = status_code(status, res.status_names)
+    t1 = time.perf_counter()
     data = {
         "cases/params": d.params,
         "cases/valid": valid.astype(np.int8),
         "cases/status": code,
-        "cases/status_counts": res.status.astype(np.int64),
+        "cases/status_counts": status,
         "cases/final_state": res.final_state,
         "cases/landing_residual": score.residual,
         "cases/landing_residual_site": spec.constraint.measurement_space(score.residual),
         "cases/distance": score.distance_m,
         "cases/likelihood": score.likelihood,
     }
-    keep = valid if spec.keep_profiles == "valid" else np.ones_like(valid) if spec.keep_profiles == "all" else None
     if keep is not None and keep.any():
-        prof = np.where(keep[:, None, None], res.profiles, np.nan)
-        for j, q in enumerate(res.quantities):
+        prof = np.where(keep[:, None, None], profiles, np.nan)
+        for j, q in enumerate(quantities):
             data[f"profiles/{q}"] = prof[:, :, j]
     store.write_block(spec.cube, spec.iteration, spec.start, data, spec.flag_dir, spec.block)
     return {"block": spec.block, "n": int(cases.size), "valid": int(valid.sum()),
