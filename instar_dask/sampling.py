@@ -143,3 +143,17 @@ def apriori_gaussian(apriori_state: np.ndarray, state_cov: np.ndarray, imu_sigma
         cov[9:, 9:] = np.diag(np.asarray(imu_sigma) ** 2)
     mean = np.concatenate([apriori_state, np.zeros(15)])
     return Gaussian(mean, cov, TRAJECTORY_NAMES)
+
+
+def cp_table_seed(seed: int, iteration: int, case: int) -> int:
+    """The per-case seed of the Cp-table perturbation (method.md §7): a 64-bit integer derived
+    from (seed, iteration, case) only, so a case's dispersed tables can be rebuilt from it."""
+    ss = np.random.SeedSequence(seed, spawn_key=(iteration, case, 1))
+    return int(ss.generate_state(1, dtype=np.uint64)[0])
+
+
+def perturb_cp_table(cp: np.ndarray, table_seed: int, rel_3sigma: float = 0.02) -> np.ndarray:
+    """One case's dispersed Cp tables: every grid value times (1 + N(0, (rel_3sigma/3)^2)),
+    independently (method.md §7); built inside the task from the case's seed, never stored."""
+    rng = np.random.default_rng(np.random.SeedSequence(table_seed))
+    return cp * (1.0 + (rel_3sigma / 3.0) * rng.standard_normal(cp.shape))

@@ -1,0 +1,57 @@
+"""Dispersions: eigendecomposition draws, per-case streams, Cp-table perturbation."""
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from instar_dask.errors import CovarianceError
+from instar_dask.sampling import (
+    ExtraParameter,
+    Gaussian,
+    cp_table_seed,
+    draw_cases,
+    perturb_cp_table,
+)
+
+
+def test_gaussian_draws_honour_mean_and_correlated_covariance():
+    cov = np.array([[4.0, 1.9, 0.0], [1.9, 1.0, 0.0], [0.0, 0.0, 0.0]])  # singular (PSD)
+    g = Gaussian(np.array([1.0, -2.0, 3.0]), cov)
+    x = draw_cases(g, (), 5, 0, np.arange(20_000)).params
+    np.testing.assert_allclose(x.mean(axis=0), [1, -2, 3], atol=0.05)
+    np.testing.assert_allclose(np.cov(x.T), cov, atol=0.08)
+    assert np.all(x[:, 2] == 3.0)
+
+
+def test_non_psd_and_asymmetric_covariances_are_refused():
+    with pytest.raises(CovarianceError, match="positive semi-definite"):
+        Gaussian(np.zeros(2), np.array([[1.0, 2.0], [2.0, 1.0]]))
+    with pytest.raises(CovarianceError, match="not symmetric"):
+        Gaussian(np.zeros(2), np.array([[1.0, 0.5], [0.1, 1.0]]))
+
+
+def test_a_case_draws_the_same_numbers_in_any_block():
+    g = Gaussian(np.zeros(4), np.diag([1.0, 2.0, 3.0, 4.0]))
+    ex = (ExtraParameter("u", "1", "uniform", (), -1.0, 2.0),)
+    a = draw_cases(g, ex, 9, 2, np.arange(100))
+    b = draw_cases(g, ex, 9, 2, np.array([57, 3, 99]))
+    np.testing.assert_array_equal(a.params[[57, 3, 99]], b.params)
+    np.testing.assert_array_equal(a.accept_u[[57, 3, 99]], b.accept_u)
+    # adding an extra parameter does not change the trajectory draws or the acceptance uniform
+    c = draw_cases(g, (), 9, 2, np.arange(100))
+    np.testing.assert_array_equal(a.params[:, :4], c.params)
+    np.testing.assert_array_equal(a.accept_u, c.accept_u)
+    assert stats.kstest(a.params[:, 4], stats.uniform(-1, 2).cdf).pvalue > 1e-3
+
+
+def test_cp_table_perturbation_statistics_and_reproducibility():
+    """Relative perturbations: mean 0 and 3 sigma = 2 % per grid point over many cases
+    (tolerances: 4 standard errors); one case's table is rebuilt from its seed alone."""
+    cp = np.linspace(0.5, 1.8, 7 * 5 * 4).reshape(7, 5, 4)
+    n = 2000
+    rel = np.stack([perturb_cp_table(cp, cp_table_seed(3, 0, c)) / cp - 1.0 for c in range(n)])
+    se_mean = (0.02 / 3) / np.sqrt(n)
+    assert np.abs(rel.mean(axis=0)).max() < 4.5 * se_mean
+    np.testing.assert_allclose(3 * rel.std(axis=0), 0.02, rtol=4.5 / np.sqrt(2 * n) * 1.2)
+    np.testing.assert_array_equal(perturb_cp_table(cp, cp_table_seed(3, 0, 17)), cp * (1 + rel[17]))
+    assert cp_table_seed(3, 0, 17) != cp_table_seed(3, 1, 17)
