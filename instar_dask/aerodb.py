@@ -89,7 +89,7 @@ MACH_GRID = _segments(
 )  # fmt: skip
 ALPHA_T_GRID_DEG = np.arange(0.0, 35.5, 1.0)  # covers the (alpha, beta) grid corners (31.5 deg)
 ALPHA_GRID_DEG = np.arange(-30.0, 10.5, 1.0)
-BETA_GRID_DEG = np.arange(-10.0, 10.5, 1.0)
+BETA_GRID_DEG = np.arange(-10.0, 10.5, 2.0)
 
 
 def default_aerodb_path() -> Path:
