@@ -89,8 +89,9 @@ def test_coarse_coast_step_moves_the_landing_by_less_than_10_cm(synth_flight):
 
 
 def test_atmosphere_on_the_truth_trajectory_with_the_truth_ca(perfect_flight, msl):
-    """Density within 0.5 % where the sensed axial acceleration exceeds 20x its noise sigma
-    (0.057 m/s2); pressure and temperature within 1 % there (measured bands in the asserts)."""
+    """Where the sensed axial acceleration exceeds 20x its noise sigma (0.057 m/s2: t0+564 s to
+    parachute deploy, 88 -> 5 km altitude) density is within 0.5 % (measured 0.014 %), pressure
+    and temperature within 0.2 % (measured 0.067 %: the first-order hydrostatic Euler step)."""
     tr = perfect_flight["truth"]
     t = tr["time"].values
     ev = event_times(perfect_flight)
@@ -115,4 +116,4 @@ def test_atmosphere_on_the_truth_trajectory_with_the_truth_ca(perfect_flight, ms
            for k, v in (("density", "density"), ("pressure", "pressure"), ("temperature", "temperature"))}
     assert sensed.sum() > 10_000 and status[1] == 0
     assert rel["density"].max() < 0.005
-    assert rel["pressure"].max() < 0.01 and rel["temperature"].max() < 0.01
+    assert rel["pressure"].max() < 0.002 and rel["temperature"].max() < 0.002
