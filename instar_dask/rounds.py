@@ -107,11 +107,16 @@ def _maybe_crash(spec: BlockSpec) -> None:
         os._exit(1)  # a worker dying mid-task, once
 
 
-def compute_block(spec: BlockSpec, cases: np.ndarray, *, atmosphere: bool = True):
-    """Draw and reconstruct the given cases: (draws, BlockResult, Score) — no I/O."""
+def compute_block(spec: BlockSpec, cases: np.ndarray, *, atmosphere: bool = True, profiles: bool = True):
+    """Draw and reconstruct the given cases: (draws, BlockResult, Score) — no I/O.
+
+    ``profiles=False`` outputs only the last step (the trajectory itself is the same).
+    """
     from instar_dask.reconstruct import reconstruct_block
 
     prep, steps, atm = worker_context(spec.inputs)
+    if not profiles:
+        steps = steps[-1:]
     d = draw_cases(spec.gauss, spec.extras, spec.seed, spec.iteration, cases)
     atm_par = None
     if atm is not None and atmosphere:
@@ -127,25 +132,27 @@ def compute_block(spec: BlockSpec, cases: np.ndarray, *, atmosphere: bool = True
 def run_block(spec: BlockSpec) -> dict:
     """Task: compute one block, write it into the store, return its small scores.
 
-    The trajectory of every case is integrated first (the atmosphere never feeds back into
-    it); the atmosphere is then reconstructed for the cases whose profiles are kept (by default
-    the valid ones), so a 50,000-case iteration with 0.1 % valid pays the atmosphere for 50.
+    Every case is integrated once to score it (final state only); the cases whose profiles are
+    kept (by default the valid ones) are integrated again with their 1 Hz outputs and the
+    atmosphere (which never feeds back into the trajectory; the final states are checked
+    identical), so a 50,000-case iteration with 0.1 % valid pays the profiles for 50.
     """
     from instar_dask import store
 
     t0 = time.perf_counter()
     _maybe_crash(spec)
     cases = np.arange(spec.start, spec.stop)
-    d, res, score = compute_block(spec, cases, atmosphere=False)
+    d, res, score = compute_block(spec, cases, atmosphere=False, profiles=False)
     code = status_code(res.status, res.status_names)
     valid = score.valid & (code != 1)  # a non-finite trajectory is never valid
     keep = valid if spec.keep_profiles == "valid" else np.ones_like(valid) if spec.keep_profiles == "all" else None
     status = res.status.astype(np.int64)
-    profiles, quantities = res.profiles, res.quantities
-    if keep is not None and keep.any() and spec.inputs.atmosphere_window is not None:
-        _, ra, _ = compute_block(spec, cases[keep], atmosphere=True)
+    profiles = quantities = None
+    if keep is not None and keep.any():
+        # second pass for the kept cases only: profiles at the output cadence (+ atmosphere)
+        _, ra, _ = compute_block(spec, cases[keep], atmosphere=spec.inputs.atmosphere_window is not None)
         if not np.array_equal(ra.final_state, res.final_state[keep]):
-            raise RuntimeError("trajectory changed when the atmosphere was added (kernel bug)")
+            raise RuntimeError("trajectory changed between the scoring and the profile pass (kernel bug)")
         profiles = np.full((cases.size,) + ra.profiles.shape[1:], np.nan)
         profiles[keep] = ra.profiles
         quantities = ra.quantities
@@ -163,10 +170,9 @@ def run_block(spec: BlockSpec) -> dict:
         "cases/distance": score.distance_m,
         "cases/likelihood": score.likelihood,
     }
-    if keep is not None and keep.any():
-        prof = np.where(keep[:, None, None], profiles, np.nan)
+    if profiles is not None:
         for j, q in enumerate(quantities):
-            data[f"profiles/{q}"] = prof[:, :, j]
+            data[f"profiles/{q}"] = profiles[:, :, j]
     store.write_block(spec.cube, spec.iteration, spec.start, data, spec.flag_dir, spec.block)
     return {"block": spec.block, "n": int(cases.size), "valid": int(valid.sum()),
             "compute_s": t1 - t0, "task_s": time.perf_counter() - t0}
