@@ -47,11 +47,13 @@ def main(debug: bool) -> None:
 
     \b
     Typical session:
-      instar-dask synth --out flights/msl_seed1.zarr --seed 1   build a synthetic MSL flight
-      instar-dask validate flights/msl_seed1.zarr              check a flight before a long run
-
-      instar-dask run pipelines/msl_landing_site.toml          the dissertation's experiment
-      instar-dask inspect runs/msl_landing_site                 convergence and estimate
+      instar-dask run pipelines/msl_landing_site.toml   the dissertation's experiment, with report
+      instar-dask inspect runs/msl_landing_site          convergence table and final estimate
+      instar-dask report runs/msl_landing_site           figures + index.html
+      instar-dask synth --out flights/f.zarr --seed 1    build a synthetic MSL flight (truth inside)
+      instar-dask validate flights/f.zarr                check a flight before a long run
+      instar-dask reconstruct flights/f.zarr             nominal reconstruction, landing miss
+      instar-dask bench                                  kernel speed on this machine
 
     Every command has its own --help. Exit codes: 0 ok (or already complete), 1 failure,
     2 bad config or input, 75 run store locked by another run.
