@@ -64,16 +64,6 @@ class AtmosphereConfig:
 
 
 @dataclass(frozen=True)
-class Dispersion:
-    """A non-Gaussian dispersed input: any scipy.stats distribution by name and its arguments."""
-
-    distribution: str = "norm"
-    args: tuple[float, ...] = ()
-    loc: float = 0.0
-    scale: float = 1.0
-
-
-@dataclass(frozen=True)
 class DispersionConfig:
     """Which inputs are dispersed. The trajectory part (initial state, IMU errors) is updated by
     the downselection; the atmosphere-only inputs keep their a-priori law in every iteration."""

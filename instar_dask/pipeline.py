@@ -113,18 +113,6 @@ def atmosphere_dispersions(d, tree, aero) -> tuple[tuple[ExtraParameter, ...], t
     return tuple(extras), (p0, 0.0, 0.0, 0.0, 0.0, 0.0, float(d.ca_L))
 
 
-def atmosphere_params(extras, atm_base, extra_values: np.ndarray) -> np.ndarray:
-    """Per-case atmosphere parameters (n, 7) from the realised extra parameters (n, n_extra)."""
-    out = np.tile(np.asarray(atm_base, float), (extra_values.shape[0], 1))
-    col = {"P0": 0, "mass_offset": 1, "ca_eps": 2, "ca_amplitude": 3, "ca_phase": 5}
-    for j, e in enumerate(extras):
-        if e.name == "ca_period":
-            out[:, 4] = 1.0 / extra_values[:, j]
-        else:
-            out[:, col[e.name]] = extra_values[:, j]
-    return out
-
-
 def _versions() -> dict:
     from importlib.metadata import version
 
@@ -304,10 +292,12 @@ def _run_one_iteration(store: RunStore, plan: Plan, k: int, gauss: Gaussian, cli
     t0 = time.perf_counter()
     n = plan.n_cases(k)
     p = len(plan.param_names)
+    from instar_dask.core.navigation import N_NAV_Q
     from instar_dask.reconstruct import QUANTITIES, STATUS_NAMES, UNITS
+    from instar_dask.rounds import worker_context
 
-    prep, steps, atm = _client_context(plan)
-    n_q = len(QUANTITIES) if atm is not None else 19
+    prep, steps, atm = worker_context(plan.inputs)
+    n_q = len(QUANTITIES) if atm is not None else N_NAV_Q
     times = prep.time[steps]
     coords = {"case": np.arange(n), "param": list(plan.param_names), "param_units": ("param", list(plan.param_units)),
               "status_kind": list(STATUS_NAMES), "axis": ["x", "y", "z"],
@@ -358,12 +348,6 @@ def _run_one_iteration(store: RunStore, plan: Plan, k: int, gauss: Gaussian, cli
         store.update_manifest(iterations=store.manifest()["iterations"] + [row])
         instar_update(np.zeros((nv, N_TRAJECTORY)))  # raises TooFewValidCases with the advice
     return row
-
-
-def _client_context(plan: Plan):
-    from instar_dask.rounds import worker_context
-
-    return worker_context(plan.inputs)
 
 
 def _write_summary_json(store: RunStore, cfg, rows, *, complete: bool) -> dict:

@@ -87,6 +87,18 @@ def worker_context(inputs: Inputs):
     return prep, steps, atm
 
 
+def atmosphere_params(extras, atm_base, extra_values: np.ndarray) -> np.ndarray:
+    """Per-case atmosphere parameters (n, 7) from the realised extra parameters (n, n_extra)."""
+    out = np.tile(np.asarray(atm_base, float), (extra_values.shape[0], 1))
+    col = {"P0": 0, "mass_offset": 1, "ca_eps": 2, "ca_amplitude": 3, "ca_phase": 5}
+    for j, e in enumerate(extras):
+        if e.name == "ca_period":
+            out[:, 4] = 1.0 / extra_values[:, j]
+        else:
+            out[:, col[e.name]] = extra_values[:, j]
+    return out
+
+
 def status_code(status: np.ndarray, names: tuple[str, ...]) -> np.ndarray:
     """One code per case (STATUS_CODES) from the kernel's per-case status counts."""
     col = {n: i for i, n in enumerate(names)}
@@ -120,8 +132,6 @@ def compute_block(spec: BlockSpec, cases: np.ndarray, *, atmosphere: bool = True
     d = draw_cases(spec.gauss, spec.extras, spec.seed, spec.iteration, cases)
     atm_par = None
     if atm is not None and atmosphere:
-        from instar_dask.pipeline import atmosphere_params
-
         atm_par = atmosphere_params(spec.extras, spec.atm_base, d.params[:, 24:])
     res = reconstruct_block(prep, d.params[:, :9], d.params[:, 9:24], coefficients=spec.coefficients,
                             output_steps=steps, atmosphere=atm if atmosphere else None, atm_params=atm_par)

@@ -84,7 +84,6 @@ class RunStore:
 
     def __init__(self, final: Path):
         self.paths = RunPaths(Path(final))
-        self._lock_fd = None
 
     # --- lock and state ----------------------------------------------------------------------
     @contextlib.contextmanager
