@@ -75,6 +75,8 @@ class DispersionConfig:
     mass: bool = False  # mass offset, normal with the flight's mass_sigma (16 kg 3-sigma)
     ca: bool = False  # Pinier C_A dispersion (method.md §7): eps, A, period, phase
     ca_L: float = 1.0  # Pinier L
+    cp: bool = False  # Cp-table grid perturbation for FADS (per-case seed stored, tables built in the task)
+    cp_rel_3sigma: float = 0.02  # 3-sigma relative perturbation of every Cp grid value (method.md §7)
 
 
 @dataclass(frozen=True)
@@ -100,6 +102,15 @@ class StorageConfig:
 
 
 @dataclass(frozen=True)
+class AttributionConfig:
+    """Variance shares of the reconstructed atmosphere by dispersed source (attribution.py):
+    the final iteration's valid cases again, once per source with only that source dispersed."""
+
+    enabled: bool = False
+    altitudes_km: tuple[float, ...] = (20.0, 40.0, 60.0)  # where the printed table reports
+
+
+@dataclass(frozen=True)
 class RunConfig:
     name: str = "run"
     seed: int = 0
@@ -112,6 +123,7 @@ class RunConfig:
     downselect: DownselectConfig = field(default_factory=DownselectConfig)
     iterations: IterationsConfig = field(default_factory=IterationsConfig)
     storage: StorageConfig = field(default_factory=StorageConfig)
+    attribution: AttributionConfig = field(default_factory=AttributionConfig)
 
     def to_dict(self) -> dict:
         return _plain(dataclasses.asdict(self))
@@ -134,7 +146,7 @@ CHOICES = {
 POSITIVE = {"iterations.first_cases", "iterations.cases", "iterations.max_iterations", "iterations.block_size",
             "navigation.output_cadence_s", "atmosphere.mach_tolerance", "atmosphere.max_iterations"}
 NON_NEGATIVE = {"navigation.coast_step_s", "downselect.radius_m", "dispersions.imu_sigma_scale", "seed",
-                "dispersions.ca_L"}
+                "dispersions.ca_L", "dispersions.cp_rel_3sigma"}
 
 
 def _plain(x):
@@ -208,6 +220,9 @@ def _check(path, v):
         raise ConfigError(f"{path}: must be >= 0, got {v!r}")
     if path == "iterations.stop_valid_fraction" and not 0 < v <= 1:
         raise ConfigError(f"{path}: must be in (0, 1], got {v!r} (0.985 means 98.5 %)")
+    if path == "dispersions.ca_L" and not 0 <= v <= 1:
+        raise ConfigError(f"{path}: must be in [0, 1] (|dC_A| <= U needs 1 - |eps| L >= 0), got {v!r}; "
+                          "the dissertation uses 1")
     if path == "iterations.block_size" and v % 16:
         raise ConfigError(f"{path}: must be a multiple of 16 (the kernel's lane block), got {v!r}; try {max(16, v // 16 * 16)}")
     return v

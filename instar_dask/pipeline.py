@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from instar_dask import __version__
+from instar_dask import __version__, bands
 from instar_dask.config import LoadedConfig
 from instar_dask.downselect import LandingSite, TooFewValidCases, instar_update, should_stop
 from instar_dask.rounds import BlockSpec, Inputs, run_iteration
@@ -34,8 +34,9 @@ from instar_dask.sampling import (
 )
 from instar_dask.store import RunStore, StoreMismatch, iteration_group
 
-BANDS = (0.135, 16.0, 50.0, 84.0, 99.865)
-STAT_NAMES = ("mean", "std", "p0.135", "p16", "p50", "p84", "p99.865", "count")
+# one pass with outputs and atmosphere for every case beats scoring first and re-running the
+# kept ones once more than about a third of the cases are kept (atmosphere ~2x navigation)
+SINGLE_PASS_ABOVE = 0.3
 
 
 @dataclass
@@ -165,6 +166,10 @@ class Plan:
         self.extras, self.atm_base = atmosphere_dispersions(cfg.dispersions, tree, load_msl().aero)
         self.param_names = TRAJECTORY_NAMES + tuple(e.name for e in self.extras)
         self.param_units = TRAJECTORY_UNITS + tuple(e.units for e in self.extras)
+        from instar_dask.bands import readout_noise
+
+        self.readout_noise = readout_noise(tree["specific_force"].values, tree["imu_time"].values,
+                                           before_s=window[0] if window else t0 + 500.0)
         ig = cfg.navigation.integrator
         self.coefficients = (ig.A1, ig.A2, ig.a1, ig.a2)
 
@@ -172,14 +177,18 @@ class Plan:
         it = self.lc.config.iterations
         return it.first_cases if k == 0 else it.cases
 
-    def specs(self, store: RunStore, k: int, gauss: Gaussian, blocks=None) -> list[BlockSpec]:
+    def specs(self, store: RunStore, k: int, gauss: Gaussian, blocks=None, *,
+              expected_valid: float = 0.0) -> list[BlockSpec]:
+        """Block tasks of iteration k. ``expected_valid`` (the last iteration's valid
+        fraction) picks the cheaper of the two equivalent task plans (rounds.run_block)."""
         cfg = self.lc.config
         B, n = cfg.iterations.block_size, self.n_cases(k)
         nb = math.ceil(n / B)
         flag_dir = store.paths.staging / "blocks" / iteration_group(k)
         return [BlockSpec(self.inputs, str(store.cube), str(flag_dir), k, b, b * B, min(n, (b + 1) * B),
                           cfg.seed, gauss, self.extras, self.coefficients, self.constraint,
-                          cfg.storage.keep_profiles, self.atm_base)
+                          cfg.storage.keep_profiles, self.atm_base, expected_valid >= SINGLE_PASS_ABOVE,
+                          cfg.dispersions.cp)
                 for b in range(nb) if blocks is None or b in blocks]
 
 
@@ -197,22 +206,9 @@ def _case_vars(n, p, n_status, status_names, plan: Plan):
         "landing_residual_site": (("case", "site_axis"), (n, 3), f8, {"long_name": "landing residual as East-longitude, latitude, radius differences", "units": "m"}),
         "distance": (("case",), (n,), f8, {"long_name": "distance of the landing position from the reference site", "units": "m"}),
         "likelihood": (("case",), (n,), f8, {"long_name": "constraint likelihood (uniform: 0/1)", "units": "1"}),
-    }
-
-
-def _bands(x: np.ndarray) -> np.ndarray:
-    """(stat, time) statistics over cases (axis 0) of finite values."""
-    with np.errstate(invalid="ignore"):
-        cnt = np.sum(np.isfinite(x), axis=0).astype(float)
-        ok = cnt > 0
-        out = np.full((len(STAT_NAMES), x.shape[1]), np.nan)
-        if ok.any():
-            xs = x[:, ok]
-            out[0, ok] = np.nanmean(xs, axis=0)
-            out[1, ok] = np.nanstd(xs, axis=0)
-            out[2:7, ok] = np.nanpercentile(xs, BANDS, axis=0)
-        out[7] = cnt
-    return out
+    } | ({"cp_seed": (("case",), (n,), "uint64", {
+        "long_name": "seed of the case's Cp-table perturbation (instar_dask.sampling.perturb_cp_table)"})}
+        if plan.lc.config.dispersions.cp else {})
 
 
 def run(lc: LoadedConfig, client, *, out: Path | None = None, overwrite: bool = False,
@@ -262,6 +258,8 @@ def run(lc: LoadedConfig, client, *, out: Path | None = None, overwrite: bool = 
             if not stopped:
                 gauss = _next_dispersion(store, k, plan, gauss)
             k += 1
+        if cfg.attribution.enabled and plan.inputs.atmosphere_window is not None:
+            _attribution(store, plan, rows[-1]["iteration"], gauss, client, log)
         conv = xr.Dataset(
             {name: ("iteration", np.array([r[key] for r in rows]), {"units": u, "long_name": ln})
              for name, key, u, ln in (
@@ -276,6 +274,30 @@ def run(lc: LoadedConfig, client, *, out: Path | None = None, overwrite: bool = 
         path = store.finalise()
         summary = _write_summary_json(store, cfg, rows, complete=True)
     return RunOutcome("complete", path, summary)
+
+
+def _attribution(store: RunStore, plan: Plan, k: int, gauss: Gaussian, client, log) -> None:
+    """Variance shares by source for the valid cases of iteration k (attribution.py)."""
+    import xarray as xr
+
+    from instar_dask import attribution
+
+    c = store.read_cases(k, ["params", "valid"])
+    params = c["params"][c["valid"] == 1]
+    if params.shape[0] < 2:
+        return
+    summ = xr.open_zarr(store.cube, group=f"{iteration_group(k)}/summary_altitude", consolidated=False)
+    total = {q: summ[q].sel(stat="std").values ** 2 for q in attribution.QUANTITIES}
+    sources = attribution.active_sources(plan.lc.config.dispersions, plan.param_names)
+    spec = plan.specs(store, k, gauss)[0]
+    t0 = time.perf_counter()
+    ds = attribution.attribute(client, spec, params, plan.param_names, sources, params[:, :N_TRAJECTORY].mean(axis=0),
+                               float(plan.atm_base[0]), summ["altitude"].values, total,
+                               block=plan.lc.config.iterations.block_size)
+    ds.attrs["iteration"] = k
+    store.write_dataset(ds, "attribution")
+    alts = tuple(1e3 * a for a in plan.lc.config.attribution.altitudes_km)
+    log(attribution.share_table(ds, alts) + f"\n({len(sources)} one-source runs, {time.perf_counter() - t0:.1f} s)")
 
 
 def _next_dispersion(store: RunStore, k: int, plan: Plan, prev: Gaussian) -> Gaussian:
@@ -314,26 +336,29 @@ def _run_one_iteration(store: RunStore, plan: Plan, k: int, gauss: Gaussian, cli
                            cfg.iterations.block_size)
     g = iteration_group(k)
     store.write_dataset(xr.Dataset({"nominal": ("param", gauss.mean), "covariance": (("param", "param_"), gauss.cov)},
-                                   coords={"param": list(plan.param_names)}), f"{g}/dispersion")
+                                   coords={"param": list(gauss.names)}), f"{g}/dispersion")
     done = store.done_blocks(k)
-    specs = [s for s in plan.specs(store, k, gauss) if s.block not in done]
+    prev = store.manifest()["iterations"]
+    expected = prev[-1]["valid_fraction"] if prev and k > 0 else 0.0
+    specs = [s for s in plan.specs(store, k, gauss, expected_valid=expected) if s.block not in done]
     results, nominal = run_iteration(client, specs, nominal_mean=gauss.mean, progress=progress,
                                      label=f"iteration {k}: {n} cases")
     c = store.read_cases(k, ["valid", "distance", "status"])
     valid = c["valid"] == 1
     nv = int(valid.sum())
-    # summary bands over the valid cases (profiles of valid cases only are kept by default)
+    # summary bands over the valid cases (profiles of valid cases only are kept by default),
+    # against time and altitude, one quantity at a time; the truth comparison when there is one
     if profiles is not None and nv:
         idx = np.nonzero(valid)[0]
-        prof = store.read_profiles(k, idx, list(profiles))
         units = {q: profiles[q][3]["units"] for q in profiles}
-        if {"v_rel_x", "v_rel_y", "v_rel_z"} <= set(prof):
-            prof["speed"] = np.sqrt(prof["v_rel_x"] ** 2 + prof["v_rel_y"] ** 2 + prof["v_rel_z"] ** 2)
-            units["speed"] = "m s-1"
-        summ = xr.Dataset({q: (("stat", "time"), _bands(x), {"units": units[q]}) for q, x in prof.items()},
-                          coords={"stat": list(STAT_NAMES), "time": times})
-        summ.attrs["cases"] = nv
+        summ, summ_h = bands.summarise(lambda names: store.read_profiles(k, idx, names), list(profiles),
+                                       times, units)
         store.write_dataset(summ, f"{g}/summary")
+        store.write_dataset(summ_h, f"{g}/summary_altitude")
+        if "truth" in plan.tree.children and plan.inputs.atmosphere_window is not None:
+            store.write_dataset(bands.truth_comparison(plan.tree["truth"], summ, summ_h, noise_mps2=plan.readout_noise,
+                                                       window=plan.inputs.atmosphere_window),
+                                f"{g}/truth_comparison")
     wall = time.perf_counter() - t0
     compute = sum(r["compute_s"] for r in results)
     row = {"iteration": k, "cases": n, "valid": nv, "valid_fraction": nv / n, "valid_pct": 100.0 * nv / n,

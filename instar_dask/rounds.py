@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from instar_dask.downselect import LandingSite
-from instar_dask.sampling import ExtraParameter, Gaussian, draw_cases
+from instar_dask.sampling import ExtraParameter, Gaussian, cp_table_seed, draw_cases
 
 STATUS_CODES = {0: "ok", 1: "non-finite state", 2: "atmosphere out of table", 3: "atmosphere did not converge"}
 CRASH_ENV = "INSTAR_DASK_FAULT_INJECT"  # "<iteration>:<block>:<marker file>": os._exit once (tests)
@@ -57,6 +57,8 @@ class BlockSpec:
     constraint: LandingSite
     keep_profiles: str  # "valid", "all", "none"
     atm_base: tuple[float, ...] = field(default=())  # default per-case atmosphere params
+    single_pass: bool = False  # integrate every case with profiles at once (most will be kept)
+    cp_tables: bool = False  # store each case's Cp-table perturbation seed (FADS, method.md §7)
 
 
 @lru_cache(maxsize=2)
@@ -122,9 +124,10 @@ def _maybe_crash(spec: BlockSpec) -> None:
 def compute_block(spec: BlockSpec, cases: np.ndarray, *, atmosphere: bool = True, profiles: bool = True):
     """Draw and reconstruct the given cases: (draws, BlockResult, Score) — no I/O.
 
-    ``profiles=False`` outputs only the last step (the trajectory itself is the same).
+    ``profiles=False`` outputs only the last step (the trajectory itself is the same). A few
+    cases run on the one-case kernel (bit-identical), not padded to a whole 16-lane block.
     """
-    from instar_dask.reconstruct import reconstruct_block
+    from instar_dask.reconstruct import LANES, reconstruct_block
 
     prep, steps, atm = worker_context(spec.inputs)
     if not profiles:
@@ -134,7 +137,8 @@ def compute_block(spec: BlockSpec, cases: np.ndarray, *, atmosphere: bool = True
     if atm is not None and atmosphere:
         atm_par = atmosphere_params(spec.extras, spec.atm_base, d.params[:, 24:])
     res = reconstruct_block(prep, d.params[:, :9], d.params[:, 9:24], coefficients=spec.coefficients,
-                            output_steps=steps, atmosphere=atm if atmosphere else None, atm_params=atm_par)
+                            output_steps=steps, atmosphere=atm if atmosphere else None, atm_params=atm_par,
+                            kernel="reference" if cases.size <= LANES // 2 else "batched")
     score = spec.constraint.score({"landing_position_M": res.final_state[:, :3]}, d.accept_u)
     return d, res, score
 
@@ -142,25 +146,37 @@ def compute_block(spec: BlockSpec, cases: np.ndarray, *, atmosphere: bool = True
 def run_block(spec: BlockSpec) -> dict:
     """Task: compute one block, write it into the store, return its small scores.
 
-    Every case is integrated once to score it (final state only); the cases whose profiles are
-    kept (by default the valid ones) are integrated again with their 1 Hz outputs and the
-    atmosphere (which never feeds back into the trajectory; the final states are checked
-    identical), so a 50,000-case iteration with 0.1 % valid pays the profiles for 50.
+    Two passes by default: every case is integrated once to score it (final state only) and
+    the cases whose profiles are kept (by default the valid ones) again with their outputs
+    and the atmosphere (which never feeds back into the trajectory; the final states are
+    checked identical), so a 50,000-case iteration with 0.1 % valid pays the profiles for 50.
+    ``spec.single_pass`` integrates every case with outputs and atmosphere at once and drops
+    what is not kept — cheaper when most cases will be kept. Both give the same store, bit
+    for bit.
     """
     from instar_dask import store
 
     t0 = time.perf_counter()
     _maybe_crash(spec)
     cases = np.arange(spec.start, spec.stop)
-    d, res, score = compute_block(spec, cases, atmosphere=False, profiles=False)
-    code = status_code(res.status, res.status_names)
+    with_atm = spec.inputs.atmosphere_window is not None
+    single = spec.single_pass and spec.keep_profiles != "none"
+    d, res, score = compute_block(spec, cases, atmosphere=single and with_atm, profiles=single)
+    status = res.status.astype(np.int64)
+    code = status_code(status, res.status_names)
     valid = score.valid & (code != 1)  # a non-finite trajectory is never valid
     keep = valid if spec.keep_profiles == "valid" else np.ones_like(valid) if spec.keep_profiles == "all" else None
-    status = res.status.astype(np.int64)
     profiles = quantities = None
-    if keep is not None and keep.any():
+    if single:
+        status[~keep, 1:] = 0  # what the scoring pass (no atmosphere) reports for dropped cases
+        code = status_code(status, res.status_names)
+        if keep.any():
+            profiles = res.profiles.copy()
+            profiles[~keep] = np.nan
+            quantities = res.quantities
+    elif keep is not None and keep.any():
         # second pass for the kept cases only: profiles at the output cadence (+ atmosphere)
-        _, ra, _ = compute_block(spec, cases[keep], atmosphere=spec.inputs.atmosphere_window is not None)
+        _, ra, _ = compute_block(spec, cases[keep], atmosphere=with_atm)
         if not np.array_equal(ra.final_state, res.final_state[keep]):
             raise RuntimeError("trajectory changed between the scoring and the profile pass (kernel bug)")
         profiles = np.full((cases.size,) + ra.profiles.shape[1:], np.nan)
@@ -180,6 +196,9 @@ def run_block(spec: BlockSpec) -> dict:
         "cases/distance": score.distance_m,
         "cases/likelihood": score.likelihood,
     }
+    if spec.cp_tables:
+        data["cases/cp_seed"] = np.array([cp_table_seed(spec.seed, spec.iteration, int(c)) for c in cases],
+                                         dtype=np.uint64)
     if profiles is not None:
         for j, q in enumerate(quantities):
             data[f"profiles/{q}"] = profiles[:, :, j]
@@ -196,7 +215,7 @@ def run_nominal(spec: BlockSpec, mean: np.ndarray) -> dict:
     x = np.asarray(mean, float)[None, :]
     atm_par = np.asarray(spec.atm_base, float)[None, :] if atm is not None else None
     res = reconstruct_block(prep, x[:, :9], x[:, 9:24], coefficients=spec.coefficients, output_steps=steps,
-                            atmosphere=atm, atm_params=atm_par)
+                            atmosphere=atm, atm_params=atm_par, kernel="reference")
     score = spec.constraint.score({"landing_position_M": res.final_state[:, :3]}, np.zeros(1))
     return {"distance_m": float(score.distance_m[0]), "residual_m": score.residual[0].tolist(),
             "final_state": res.final_state[0].tolist()}
@@ -219,3 +238,21 @@ def run_iteration(client, specs: list[BlockSpec], *, nominal_mean=None, progress
             bar.advance(1)
     nominal = nominal_f.result() if nominal_f is not None else None
     return out, nominal
+
+
+def run_variant_block(spec: BlockSpec, params: np.ndarray, grid: np.ndarray,
+                      quantities=("density", "pressure", "temperature")) -> dict:
+    """Task: integrate given parameter rows (n, p) with the atmosphere and return the
+    atmosphere quantities on the altitude ``grid`` {q: (n, k)} (uncertainty attribution:
+    the same cases with some dispersed inputs held at their nominal values)."""
+    from instar_dask.bands import AltitudeResampler
+    from instar_dask.reconstruct import LANES, reconstruct_block
+
+    prep, steps, atm = worker_context(spec.inputs)
+    params = np.atleast_2d(np.asarray(params, float))
+    atm_par = atmosphere_params(spec.extras, spec.atm_base, params[:, 24:])
+    res = reconstruct_block(prep, params[:, :9], params[:, 9:24], coefficients=spec.coefficients,
+                            output_steps=steps, atmosphere=atm, atm_params=atm_par,
+                            kernel="reference" if params.shape[0] <= LANES // 2 else "batched")
+    to_alt = AltitudeResampler(res.quantity("altitude"), grid)
+    return {q: to_alt(res.quantity(q)) for q in quantities}

@@ -107,6 +107,24 @@ class ExtraParameter:
         return dist(*self.args, loc=self.loc, scale=self.scale).ppf(u)
 
 
+# Each known extra input has a fixed uniform of its case's stream, so switching one source on
+# or off never changes another's draws (uncertainty attribution by one-source runs); inputs
+# not listed take the slots after these, in their order.
+EXTRA_SLOTS = ("P0", "mass_offset", "ca_eps", "ca_amplitude", "ca_period", "ca_phase")
+
+
+def extra_slots(extras) -> list[int]:
+    """The uniform-draw slot of each extra parameter (see EXTRA_SLOTS)."""
+    out, nxt = [], len(EXTRA_SLOTS)
+    for e in extras:
+        if e.name in EXTRA_SLOTS:
+            out.append(EXTRA_SLOTS.index(e.name))
+        else:
+            out.append(nxt)
+            nxt += 1
+    return out
+
+
 @dataclass(frozen=True)
 class CaseDraws:
     """Realised parameters of a block of cases."""
@@ -121,15 +139,17 @@ def draw_cases(gauss: Gaussian, extras: tuple[ExtraParameter, ...], seed: int, i
     """Draw the given global case indices of an iteration (any subset, any order: same numbers)."""
     cases = np.asarray(cases, dtype=np.int64)
     p = gauss.mean.size
+    slots = extra_slots(extras)
+    n_u = max(slots, default=-1) + 1
     z = np.empty((cases.size, p))
-    u = np.empty((cases.size, len(extras)))
+    u = np.empty((cases.size, n_u))
     acc = np.empty(cases.size)
     for k, c in enumerate(cases):
         rng = case_rng(seed, iteration, int(c))
         z[k] = rng.standard_normal(p)
         acc[k] = rng.random()
-        u[k] = rng.random(len(extras))  # last: adding extras never changes the draws above
-    cols = [gauss.transform(z)] + [e.ppf(u[:, j])[:, None] for j, e in enumerate(extras)]
+        u[k] = rng.random(n_u)  # last: adding extras never changes the draws above
+    cols = [gauss.transform(z)] + [e.ppf(u[:, s])[:, None] for s, e in zip(slots, extras, strict=True)]
     return CaseDraws(cases, np.hstack(cols), acc)
 
 

@@ -185,7 +185,7 @@ class RunStore:
             data, enc = {}, {}
             for var, (dims, shape, dtype, vattrs) in spec.items():
                 chunks = tuple(block_size if d == "case" else s for d, s in zip(dims, shape, strict=True))
-                fill = np.nan if np.dtype(dtype).kind == "f" else -1
+                fill = np.nan if np.dtype(dtype).kind == "f" else 0 if np.dtype(dtype).kind == "u" else -1
                 data[var] = xr.DataArray(da.full(shape, fill, dtype=dtype, chunks=chunks), dims=dims, attrs=vattrs)
                 enc[var] = {"chunks": chunks, "fill_value": fill}
             used = {d for v in data.values() for d in v.dims}

@@ -198,3 +198,38 @@ def test_zero_valid_cases_stops_clearly_and_corrupts_nothing(tmp_path, synth_fli
     r2 = _run(cfg)  # rerunning says the same, still nothing corrupted
     assert r2.returncode == 2 and "valid case" in r2.stderr
     xr.testing.assert_identical(open_run(out)["iteration_000/cases"].to_dataset(), c.to_dataset())
+
+
+def test_single_pass_and_two_pass_blocks_store_the_same_bits(tmp_path, synth_flight_path, monkeypatch):
+    """The two task plans of rounds.run_block (score then re-run the kept cases, or one pass
+    with outputs for all) write identical data; half of the block is made valid, and a tiny
+    kept set also exercises the one-case kernel."""
+    import dataclasses
+    from pathlib import Path
+
+    from instar_dask import rounds, store
+    from instar_dask.config import load_config
+    from instar_dask.pipeline import Plan
+
+    cfg, _ = _config(tmp_path, synth_flight_path, block=32)
+    plan = Plan(load_config(cfg), Path(synth_flight_path))
+
+    class FakeStore:
+        class paths:
+            staging = tmp_path / "staging"
+        cube = str(tmp_path / "cube.zarr")
+
+    written = []
+    monkeypatch.setattr(store, "write_block", lambda cube, k, start, data, flag_dir, block: written.append(data))
+    spec = plan.specs(FakeStore, 0, plan.apriori)[1]
+    rounds.run_block(spec)
+    dist = np.sort(written.pop()["cases/distance"])
+    for radius in (0.5 * (dist[15] + dist[16]), 0.5 * (dist[1] + dist[2])):  # 16 kept, then 2 kept
+        s2 = dataclasses.replace(spec, constraint=dataclasses.replace(spec.constraint, radius_m=float(radius)))
+        rounds.run_block(s2)
+        rounds.run_block(dataclasses.replace(s2, single_pass=True))
+        two, one = written[-2], written[-1]
+        assert int(two["cases/valid"].sum()) in (16, 2)
+        assert sorted(two) == sorted(one)
+        for key in two:
+            np.testing.assert_array_equal(two[key], one[key], err_msg=key)

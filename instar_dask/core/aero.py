@@ -45,6 +45,28 @@ def locate(axis, x):
 
 
 @njit
+def locate_from(axis, x, i):
+    """:func:`locate` started from cell ``i`` (walks to the neighbouring cells; ``i < 0``: a
+    binary search). Same result as ``locate(axis, x)``; cheap when x moved little."""
+    if i < 0:
+        return locate(axis, x)
+    n = axis.shape[0]
+    if x != x:
+        return 0, math.nan, 1
+    if x <= axis[0]:
+        return 0, 0.0, 1 if x < axis[0] else 0
+    if x >= axis[n - 1]:
+        return n - 2, 1.0, 1 if x > axis[n - 1] else 0
+    if i > n - 2:
+        i = n - 2
+    while axis[i] > x:
+        i -= 1
+    while axis[i + 1] <= x:
+        i += 1
+    return i, (x - axis[i]) / (axis[i + 1] - axis[i]), 0
+
+
+@njit
 def _lerp(a, b, w):
     return (1.0 - w) * a + w * b
 

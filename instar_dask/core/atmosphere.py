@@ -7,6 +7,7 @@ At every sample k of the window [t_s, t_e]:
 3. temperature T_k = P_k Mm / (rho_k Ru)
 4. Mach        M_k = V_k / sqrt(gamma P_k / rho_k)
 5. iterate 1-4 (C_A depends on Mach) until |M_new - M| <= tol M_new, at most ``max_iter`` times
+   (Newton steps on the fixed point M = G(M) with the cell's dC_A/dM; about 2 evaluations)
 6. dynamic pressure q_k = rho_k V_k^2 / 2
 
 P_k depends only on step k-1, so the iteration is the fixed point rho <-> Mach at fixed P_k.
@@ -49,7 +50,7 @@ from instar_dask.constants import (
     MARS_R_EQ_M,
 )
 from instar_dask.core._jit import njit
-from instar_dask.core.aero import interp2
+from instar_dask.core.aero import _lerp, locate, locate_from
 
 MU = MARS_GM_M3_S2
 R_EQ = MARS_R_EQ_M
@@ -151,6 +152,18 @@ def sigma_ca(mach, cfg):
 
 
 @njit(forceinline=True)
+def sigma_ca_slope(mach, cfg):
+    """(sigma_CA(M), d sigma_CA / dM) of :func:`sigma_ca`."""
+    lo, hi = cfg[CFG_SIG_MACH_LO], cfg[CFG_SIG_MACH_HI]
+    if mach >= hi:
+        return cfg[CFG_SIG_REL_HI], 0.0
+    if mach <= lo:
+        return cfg[CFG_SIG_REL_LO], 0.0
+    d = (cfg[CFG_SIG_REL_HI] - cfg[CFG_SIG_REL_LO]) / (hi - lo)
+    return cfg[CFG_SIG_REL_LO] + (mach - lo) * d, d
+
+
+@njit(forceinline=True)
 def pinier_ca(ca, mach, g_t, eps, L, cfg):
     """Pinier-dispersed C~_A = C_A + sigma(M) C_A [eps L + (1 - |eps| L) G(t)] (g_t = G(t))."""
     u = sigma_ca(mach, cfg) * ca
@@ -185,12 +198,31 @@ def flow_angles(q1, q2, q3, q4, vx, vy, vz, cb):
 
 
 @njit(forceinline=True)
-def atm_step(t, h, rmag, V, alpha_t, a_x, first, P_prev, rho_prev, g_prev, h_prev, M_prev,
+def total_angle(q1, q2, q3, q4, vx, vy, vz, cb):
+    """(alpha_T, |V|) only, as in :func:`flow_angles` (one atan2 instead of three inverse
+    trigonometric calls; the atmosphere needs nothing else)."""
+    ee = q1 * q1 + q2 * q2 + q3 * q3
+    s = q4 * q4 - ee
+    ev2 = 2.0 * (q1 * vx + q2 * vy + q3 * vz)
+    m2q4 = -2.0 * q4
+    xv = s * vx + ev2 * q1 + m2q4 * (q2 * vz - q3 * vy)
+    yv = s * vy + ev2 * q2 + m2q4 * (q3 * vx - q1 * vz)
+    zv = s * vz + ev2 * q3 + m2q4 * (q1 * vy - q2 * vx)
+    u = cb[0] * xv + cb[1] * yv + cb[2] * zv
+    v = cb[3] * xv + cb[4] * yv + cb[5] * zv
+    w = cb[6] * xv + cb[7] * yv + cb[8] * zv
+    vm = math.sqrt(u * u + v * v + w * w)
+    return math.atan2(math.sqrt(v * v + w * w), u), vm
+
+
+@njit(forceinline=True)
+def atm_step(t, h, rmag, V, alpha_t, a_x, first, P_prev, rho_prev, g_prev, h_prev, M_prev, M_prev2,
              P0, dmass, eps, amp, freq, phase, L, cfg, mass_t, mass_kg, ca_mach, ca_alpha, ca_table):
     """One sample of the reconstruction (steps 1-6 above).
 
     Returns (rho, P, T, Mach, qbar, C_A, g, not_converged, out_of_table, invalid); the last
-    three are 0/1 ints. ``first`` starts the hydrostatic integration at P0.
+    three are 0/1 ints. ``first`` starts the hydrostatic integration at P0. The first Mach
+    guess extrapolates the last two samples' Machs linearly (``M_prev2`` NaN: the last one).
     """
     g = MU / (rmag * rmag)
     if first:
@@ -206,6 +238,8 @@ def atm_step(t, h, rmag, V, alpha_t, a_x, first, P_prev, rho_prev, g_prev, h_pre
     num = -2.0 * m * a_x
     den = V * V * cfg[CFG_AREA]
     M = M_prev
+    if M_prev2 > 0.0 and M_prev2 < math.inf:
+        M = 2.0 * M_prev - M_prev2
     if not (M > 0.0 and M < math.inf):
         M = V / math.sqrt(gam * cfg[CFG_GAS_CONSTANT] / cfg[CFG_MOLAR_MASS] * cfg[CFG_T_GUESS])
     rho = math.nan
@@ -213,21 +247,34 @@ def atm_step(t, h, rmag, V, alpha_t, a_x, first, P_prev, rho_prev, g_prev, h_pre
     oot = 0
     converged = 0
     invalid = 0
+    j, wy, fy = locate(ca_alpha, alpha_t)  # alpha_T is fixed during the iteration
+    disp = eps * L + (1.0 - abs(eps) * L) * g_t  # Pinier factor: C~_A = C_A (1 + sigma(M) disp)
+    i = -1
     for _ in range(max_iter):
-        ca, oot = interp2(ca_mach, ca_alpha, ca_table, M, alpha_t)
+        i, wx, fx = locate_from(ca_mach, M, i)
+        c0 = _lerp(ca_table[i, j], ca_table[i, j + 1], wy)
+        c1 = _lerp(ca_table[i + 1, j], ca_table[i + 1, j + 1], wy)
+        ca = _lerp(c0, c1, wx)
+        dca = 0.0 if fx else (c1 - c0) / (ca_mach[i + 1] - ca_mach[i])  # dC_A/dM in the cell
+        oot = fx | fy
         if dispersed:
-            ca = pinier_ca(ca, M, g_t, eps, L, cfg)
+            sig, dsig = sigma_ca_slope(M, cfg)
+            dca = dca * (1.0 + sig * disp) + dsig * ca * disp
+            ca = ca + sig * ca * disp
         rho = num / (den * ca)
         if not (rho > 0.0 and P > 0.0):
             invalid = 1
             M = math.nan
             break
-        m_new = V / math.sqrt(gam * P / rho)
+        m_new = V / math.sqrt(gam * P / rho)  # the fixed-point map G(M)
         if abs(m_new - M) <= tol * m_new:
             M = m_new
             converged = 1
             break
-        M = m_new
+        # Newton on G(M) - M = 0: G'(M) = -G dC_A/dM / (2 C_A); the plain map when ill-posed
+        slope = 1.0 + 0.5 * m_new * dca / ca
+        m_next = M + (m_new - M) / slope if slope > 0.1 else m_new
+        M = m_next if m_next > 0.0 else m_new
     T = P * cfg[CFG_MOLAR_MASS] / (rho * cfg[CFG_GAS_CONSTANT])
     qbar = 0.5 * rho * V * V
     not_converged = 1 - converged - invalid
@@ -239,7 +286,7 @@ def _atmosphere_profile(t, r, v, q, a_x, cb, cfg, mass_t, mass_kg, ca_mach, ca_a
                         par, out, status):
     n = t.shape[0]
     cbt = (cb[0, 0], cb[0, 1], cb[0, 2], cb[1, 0], cb[1, 1], cb[1, 2], cb[2, 0], cb[2, 1], cb[2, 2])
-    P = rho = g = h = M = math.nan
+    P = rho = g = h = M = M2 = math.nan
     for k in range(n):
         rx, ry, rz = r[k, 0], r[k, 1], r[k, 2]
         rmag = math.sqrt(rx * rx + ry * ry + rz * rz)
@@ -247,12 +294,14 @@ def _atmosphere_profile(t, r, v, q, a_x, cb, cfg, mass_t, mass_kg, ca_mach, ca_a
         vrx = v[k, 0] + OMEGA * ry
         vry = v[k, 1] - OMEGA * rx
         vrz = v[k, 2]
-        _, _, alpha_t, vm = flow_angles(q[k, 0], q[k, 1], q[k, 2], q[k, 3], vrx, vry, vrz, cbt)
+        alpha_t, vm = total_angle(q[k, 0], q[k, 1], q[k, 2], q[k, 3], vrx, vry, vrz, cbt)
+        M_last = M
         rho, P, T, M, qbar, ca, g, nc, oot, inv = atm_step(
-            t[k], hk, rmag, vm, alpha_t, a_x[k], k == 0, P, rho, g, h, M,
+            t[k], hk, rmag, vm, alpha_t, a_x[k], k == 0, P, rho, g, h, M, M2,
             par[0], par[1], par[2], par[3], par[4], par[5], par[6],
             cfg, mass_t, mass_kg, ca_mach, ca_alpha, ca_table)
         h = hk
+        M2 = M_last
         out[k, 0] = rho
         out[k, 1] = P
         out[k, 2] = T

@@ -63,6 +63,7 @@ from instar_dask.core.atmosphere import (
     N_CFG,
     atm_step,
     flow_angles,
+    total_angle,
 )
 from instar_dask.core.frames import wrap_pi
 from instar_dask.core.imu import N_IMU_COEFS, apply_coefficients, apply_gyro_matrix
@@ -91,10 +92,10 @@ GROUP_BLOCKS = 2  # blocks integrated together over the whole arc (2 x 12 KB sta
 Y_ROW = (0, 10, 20)  # three ring-buffer slots of the state (10 rows each)
 F_ROW = (30, 37, 44)  # three slots of the derivative [dv (3), dq (4)]; dr/dt = v is read from y
 C_ROW = 51  # 24 IMU coefficients
-A_ROW = 75  # atmosphere state: P, rho, g, h, Mach, T, qbar, C_A
-P_ROW = 83  # 7 atmosphere parameters
-Q0_ROW = 90  # the attitude at the start of the arc (junction corrections)
-ROWS = 94
+A_ROW = 75  # atmosphere state: P, rho, g, h, Mach, T, qbar, C_A, Mach one node earlier
+P_ROW = 84  # 7 atmosphere parameters
+Q0_ROW = 91  # the attitude at the start of the arc (junction corrections)
+ROWS = 95
 assert P_ROW + N_ATM_PARAMS <= Q0_ROW and Q0_ROW + 4 <= ROWS and C_ROW + N_IMU_COEFS == A_ROW
 assert F_ROW[2] + 7 == C_ROW and Y_ROW[2] + 10 == F_ROW[0]
 
@@ -303,7 +304,8 @@ def _nav_outputs(t, y, cb):
 @njit(forceinline=True)
 def _atm_lane(t, first, y, c, im, lev, LEVER, cb, st, par, cfg, mass_t, mass_kg, ca_mach,
               ca_alpha, ca_table):
-    """Atmosphere update of one case at one node; st = (P, rho, g, h, Mach) of the last node.
+    """Atmosphere update of one case at one node; st = (P, rho, g, h, Mach, Mach one node
+    earlier) of the last node.
 
     Returns (rho, P, T, Mach, qbar, C_A, g, h, not_converged, out_of_table, invalid).
     """
@@ -314,9 +316,9 @@ def _atm_lane(t, first, y, c, im, lev, LEVER, cb, st, par, cfg, mass_t, mass_kg,
     h = rmag - R_EQ
     vrx = y[3] + OMEGA * ry
     vry = y[4] - OMEGA * rx
-    _, _, alpha_t, vm = flow_angles(y[6], y[7], y[8], y[9], vrx, vry, y[5], cb)
+    alpha_t, vm = total_angle(y[6], y[7], y[8], y[9], vrx, vry, y[5], cb)
     rho, P, T, M, qbar, ca, g, nc, oot, inv = atm_step(
-        t, h, rmag, vm, alpha_t, a_x, first, st[0], st[1], st[2], st[3], st[4],
+        t, h, rmag, vm, alpha_t, a_x, first, st[0], st[1], st[2], st[3], st[4], st[5],
         par[0], par[1], par[2], par[3], par[4], par[5], par[6],
         cfg, mass_t, mass_kg, ca_mach, ca_alpha, ca_table)
     return rho, P, T, M, qbar, ca, g, h, nc, oot, inv
@@ -404,8 +406,10 @@ def _one_post(k, Y, cur, node_time, node_imu, c, lev, lever_on, cb, out_nodes, j
     y = _row10(Y, cur)
     if in_atm:
         im = _tuple9(node_imu[k])
-        r = _atm_lane(node_time[k], k == atm_nodes[0], y, c, im, lev, lever_on, cb, ast, par,
+        st = (ast[0], ast[1], ast[2], ast[3], ast[4], ast[8])
+        r = _atm_lane(node_time[k], k == atm_nodes[0], y, c, im, lev, lever_on, cb, st, par,
                       cfg, mass_t, mass_kg, ca_mach, ca_alpha, ca_table)
+        ast[8] = ast[4]
         ast[0] = r[1]
         ast[1] = r[0]
         ast[2] = r[6]
@@ -447,7 +451,7 @@ def _navigate_one(node_imu, node_time, seg_nodes, seg_h, seg_corr, x0, coef, C, 
     par = (par_a[0], par_a[1], par_a[2], par_a[3], par_a[4], par_a[5], par_a[6])
     Y = np.empty((3, 10))
     F = np.empty((3, 7))
-    ast = np.full(8, math.nan)  # P, rho, g, h, Mach, T, qbar, C_A
+    ast = np.full(9, math.nan)  # P, rho, g, h, Mach, T, qbar, C_A, Mach one node earlier
     for j in range(10):
         Y[2, j] = x0[j]
     cur = np.int64(2)
@@ -563,7 +567,7 @@ def _blk_init(W, b0, b1, x0, coef, atm_par):
                 W[o + (Y_ROW[2] + j) * V] = x0[i, j]
             for j in range(N_IMU_COEFS):
                 W[o + (C_ROW + j) * V] = coef[i, j]
-            for j in range(8):
+            for j in range(9):
                 W[o + (A_ROW + j) * V] = math.nan
             for j in range(N_ATM_PARAMS):
                 W[o + (P_ROW + j) * V] = atm_par[i, j]
@@ -625,12 +629,13 @@ def _blk_post(k, W, b0, b1, cur, node_time, node_imu, lev, lever_on, cb, out_nod
                 c = _tuple24(W[o + C_ROW * V: o + (C_ROW + N_IMU_COEFS) * V: V])
                 y = _ld10(W, o + Y_ROW[cur] * V)
                 a = o + A_ROW * V
-                st = (W[a], W[a + V], W[a + 2 * V], W[a + 3 * V], W[a + 4 * V])
+                st = (W[a], W[a + V], W[a + 2 * V], W[a + 3 * V], W[a + 4 * V], W[a + 8 * V])
                 p = o + P_ROW * V
                 par = (W[p], W[p + V], W[p + 2 * V], W[p + 3 * V], W[p + 4 * V], W[p + 5 * V],
                        W[p + 6 * V])
                 r = _atm_lane(t, first, y, c, im, lev, lever_on, cb, st, par, cfg, mass_t,
                               mass_kg, ca_mach, ca_alpha, ca_table)
+                W[a + 8 * V] = W[a + 4 * V]
                 W[a] = r[1]
                 W[a + V] = r[0]
                 W[a + 2 * V] = r[6]

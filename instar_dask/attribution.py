@@ -1,0 +1,93 @@
+"""Uncertainty attribution: the share of each dispersed source in the variance of the
+reconstructed atmosphere (method.md §5, §7; the dissertation's §5.3 question).
+
+The final iteration's valid cases are integrated again once per source with only that
+source dispersed (each case keeps its own realised value of it) and every other input at its
+nominal value: the trajectory at the iteration's mean, P0 at the flight's value, no mass
+offset, no C_A dispersion. The variance of density, pressure and temperature across the
+cases, per altitude, is that source's contribution; the shares are contributions over their
+sum, and ``sum_over_total`` (the sum over the variance of the all-sources run) says how
+additive the sources are (1 for independent, linear effects).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from instar_dask.sampling import N_TRAJECTORY
+
+SOURCES = {  # source -> the parameter names it owns (trajectory: the 24 first columns)
+    "navigation": None,
+    "P0": ("P0",),
+    "mass": ("mass_offset",),
+    "C_A": ("ca_eps", "ca_amplitude", "ca_period", "ca_phase"),
+}
+NOMINAL_EXTRA = {"P0": None, "mass_offset": 0.0, "ca_eps": 0.0, "ca_amplitude": 0.0, "ca_period": 300.0,
+                 "ca_phase": 0.0}  # None: the flight's value (atm_base)
+QUANTITIES = ("density", "pressure", "temperature")
+
+
+def variant_params(params: np.ndarray, names: tuple[str, ...], source: str, trajectory_mean: np.ndarray,
+                   p0: float) -> np.ndarray:
+    """Parameter rows (n, p) with only ``source`` dispersed (see the module docstring)."""
+    out = np.array(params, dtype=float, copy=True)
+    own = SOURCES[source]
+    if source != "navigation":
+        out[:, :N_TRAJECTORY] = trajectory_mean[None, :N_TRAJECTORY]
+    for j, name in enumerate(names[N_TRAJECTORY:], start=N_TRAJECTORY):
+        if own is None or name not in own:
+            nominal = NOMINAL_EXTRA.get(name)
+            out[:, j] = p0 if nominal is None else nominal
+    return out
+
+
+def active_sources(cfg_dispersions, names) -> list[str]:
+    """The sources switched on in a config (the navigation one when either trajectory part is)."""
+    out = ["navigation"] if (cfg_dispersions.initial_state or cfg_dispersions.imu_errors) else []
+    return out + [s for s, own in SOURCES.items() if own and set(own) <= set(names)]
+
+
+def attribute(client, spec, params: np.ndarray, names, sources, trajectory_mean, p0: float,
+              grid: np.ndarray, total_var: dict, block: int = 256):
+    """Run the one-source variants on the cluster; the attribution Dataset (source, altitude)."""
+    import xarray as xr
+
+    from instar_dask.rounds import run_variant_block
+
+    var = {q: np.full((len(sources), grid.size), np.nan) for q in QUANTITIES}
+    futures = {}
+    for s in sources:
+        p = variant_params(params, names, s, trajectory_mean, p0)
+        futures[s] = [client.submit(run_variant_block, spec, p[i:i + block], grid, QUANTITIES, pure=False)
+                      for i in range(0, p.shape[0], block)]
+    for si, s in enumerate(sources):
+        parts = client.gather(futures[s])
+        for q in QUANTITIES:
+            x = np.concatenate([r[q] for r in parts])
+            with np.errstate(invalid="ignore"):
+                ok = np.isfinite(x).sum(axis=0) >= 2
+                v = np.full(grid.size, np.nan)
+                v[ok] = np.nanvar(x[:, ok], axis=0)
+            var[q][si] = v
+    data = {}
+    for q in QUANTITIES:
+        tot = var[q].sum(axis=0)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            data[f"var_{q}"] = (("source", "altitude"), var[q], {"long_name": f"variance of {q} with one source dispersed"})
+            data[f"share_{q}"] = (("source", "altitude"), var[q] / tot[None, :], {"units": "1"})
+            data[f"sum_over_total_{q}"] = ("altitude", tot / total_var[q], {"units": "1"})
+    return xr.Dataset(data, coords={"source": list(sources), "altitude": ("altitude", grid, {"units": "m"})},
+                      attrs={"cases": int(params.shape[0])})
+
+
+def share_table(ds, altitudes_m=(20e3, 40e3, 60e3), quantity: str = "density") -> str:
+    """Plain-text table of the variance shares of ``quantity`` at a few altitudes."""
+    src = list(ds["source"].values)
+    lines = [f"Variance share of {quantity} by source (one source dispersed at a time, "
+             f"{ds.attrs.get('cases', '?')} cases)",
+             f"{'altitude (km)':>14} " + " ".join(f"{s:>11}" for s in src) + f" {'sum/total':>10}"]
+    for h in altitudes_m:
+        row = ds.sel(altitude=h, method="nearest")
+        shares = " ".join(f"{100 * float(row[f'share_{quantity}'].sel(source=s)):>10.1f}%" for s in src)
+        lines.append(f"{float(row['altitude']) / 1e3:>14.1f} {shares} {float(row[f'sum_over_total_{quantity}']):>10.3f}")
+    return "\n".join(lines)
