@@ -365,6 +365,8 @@ def _run_one_iteration(store: RunStore, plan: Plan, k: int, gauss: Gaussian, cli
            "mean_distance_m": nominal["distance_m"], "nominal_residual_m": nominal["residual_m"],
            "valid_mean_distance_m": float(c["distance"][valid].mean()) if nv else float("nan"),
            "wall_s": wall, "task_compute_s": compute, "blocks_run": len(results),
+           "task_s": sum(r["task_s"] for r in results), "task_cpu_s": sum(r["task_cpu_s"] for r in results),
+           "task_compute_cpu_s": sum(r["compute_cpu_s"] for r in results),
            "status_counts": {str(s): int((c["status"] == s).sum()) for s in range(4)}}
     log(f"iteration {k}: {nv}/{n} valid ({row['valid_pct']:.2f} %), nominal lands {row['mean_distance_m']:.1f} m "
         f"from the site, {wall:.1f} s")

@@ -896,6 +896,84 @@ def _fig_atmosphere_altitude(run: _Run, summary, k: int, out: Path) -> _Figure |
     return _save(fig, out, "fig_atmosphere_vs_altitude.png", "Reconstructed atmosphere vs altitude", cap)
 
 
+def _fig_uncertainty(run: _Run, k: int, out: Path) -> tuple[_Figure | None, list[str]]:
+    """Atmosphere bands on the altitude grid (summary_altitude) against the truth, the relative
+    1-sigma of density next to that of C_A, and the variance shares by source."""
+    g = run.tree[iteration_group(k)]
+    if "summary_altitude" not in g.children:
+        return None, []
+    sa = g["summary_altitude"].to_dataset()
+    tc = g["truth_comparison"].to_dataset() if "truth_comparison" in g.children else None
+    at = run.tree["attribution"].to_dataset() if "attribution" in run.tree.children else None
+    h = np.asarray(sa["altitude"].values) * 1e-3
+    quantities = [q for q in ATMOSPHERE_QUANTITIES if q[0] in sa.data_vars]
+    ncol = len(quantities) + 1 + (at is not None)
+    fig = _figure(4.2 * ncol, 5.2)
+    axes = fig.subplots(1, ncol, sharey=True)
+    notes = []
+    use = (tc["usable_h"].values == 1) if tc is not None else np.isfinite(h)
+    for j, (name, label, unit, scale, log) in enumerate(quantities):
+        b = _bands(sa, name, scale)
+        ok = np.isfinite(b["p50"]) & use
+        ax = axes[j]
+        if log:
+            ax.set_xscale("log")
+        _draw_band(ax, h[ok], {kk: v[ok] for kk, v in b.items()}, vertical=True, labels=j == 0, log=log)
+        if tc is not None and f"truth_{name}_h" in tc:
+            tv = tc[f"truth_{name}_h"].values * scale
+            ax.plot(tv[ok], h[ok], "k--", lw=1.0, label="truth" if j == 0 else None)
+            frac = tc.attrs.get(f"inside3_fraction_{name}")
+            ax.set_title(f"{label}: truth inside 3σ at {100 * frac:.0f} % of altitudes", fontsize=9)
+        else:
+            ax.set_title(label, fontsize=10)
+        ax.set_xlabel(f"{label} [{unit}]")
+        ax.grid(alpha=0.3)
+    ax = axes[len(quantities)]
+    for name, lab, c in (("density", "σ_ρ/ρ", "C0"), ("axial_force_coefficient", "σ_CA/C_A", "C3"),
+                         ("pressure", "σ_P/P", "C2")):
+        if name in sa:
+            rel = sa[name].sel(stat="std").values / np.abs(sa[name].sel(stat="mean").values)
+            ax.plot(100 * rel[use], h[use], color=c, label=lab)
+    ax.set_xlabel("relative 1σ [%]")
+    ax.set_xlim(left=0)
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    if "dynamic_pressure" in sa and "axial_force_coefficient" in sa:
+        q = sa["dynamic_pressure"].sel(stat="mean").values
+        i = int(np.nanargmax(np.where(use, q, np.nan))) if np.any(use & np.isfinite(q)) else None
+        if i is not None:
+            rr = float(sa["density"].sel(stat="std")[i] / sa["density"].sel(stat="mean")[i])
+            rc = float(sa["axial_force_coefficient"].sel(stat="std")[i] / sa["axial_force_coefficient"].sel(stat="mean")[i])
+            notes.append(f"Near peak dynamic pressure ({h[i]:.1f} km, q = {q[i]:.0f} Pa) the density's relative "
+                         f"1σ is {100 * rr:.2f} % and the dispersed C_A's {100 * rc:.2f} % "
+                         "(ρ = −2 m a_x / (V² C_A S): a C_A-dominated uncertainty gives σ_ρ/ρ ≈ σ_CA/C_A).")
+    if at is not None:
+        ax = axes[-1]
+        for si, src in enumerate(at["source"].values):
+            ax.plot(100 * at["share_density"].sel(source=src).values[use], h[use], color=f"C{si}", label=str(src))
+        ax.set_xlabel("share of the density variance [%]")
+        ax.set_xlim(0, 100)
+        ax.legend(fontsize=8)
+        ax.grid(alpha=0.3)
+        from instar_dask.attribution import share_table
+
+        alts = tuple(1e3 * a for a in (run.config.attribution.altitudes_km if run.config else (20.0, 40.0, 60.0)))
+        notes.append("<pre>" + html.escape(share_table(at, alts)) + "</pre>")
+    if tc is not None:
+        notes.append(f"Truth comparison range: where the true sensed acceleration exceeds {tc.attrs['k_noise']:g}× "
+                     f"the per-sample readout noise ({tc.attrs['noise_mps2']:.3g} m/s², from the coast), "
+                     f"{tc.attrs['usable_altitude_min_m'] / 1e3:.1f}–{tc.attrs['usable_altitude_max_m'] / 1e3:.1f} km.")
+    axes[0].set_ylabel("altitude [km]")
+    hd, lab = axes[0].get_legend_handles_labels()
+    fig.legend(hd, lab, loc="outside lower center", ncols=5, fontsize=8)
+    fig.suptitle(f"Atmosphere uncertainty on the altitude grid, iteration {k} ({int(sa.attrs.get('cases', 0)):,} valid cases)")
+    cap = ("Each valid case's profile resampled on a 500 m altitude grid along its descent, then the median, "
+           "16–84 % and 0.135–99.865 % bands per altitude; dashed: the truth. Relative 1σ of density, C_A "
+           "and pressure; and, when the run has an [attribution] stage, each source's share of the density "
+           "variance (one source dispersed at a time).")
+    return _save(fig, out, "fig_atmosphere_uncertainty.png", "Atmosphere uncertainty by altitude", cap), notes
+
+
 # ------------------------------------------------------------------------------------------
 # 5. Histograms and chi-squared
 # ------------------------------------------------------------------------------------------
@@ -1260,6 +1338,10 @@ def write_report(run_path, out_dir, *, max_scatter_points: int = MAX_SCATTER_POI
                   _fig_atmosphere_altitude(run, summ, last, out)):
             if f:
                 figs.append(f)
+        f, notes = _fig_uncertainty(run, last, out)
+        if f:
+            figs.append(f)
+            parts += [n if n.startswith("<pre>") else f"<p>{html.escape(n)}</p>" for n in notes]
         if not run.truth_profiles:
             parts.append("<p>The run's flight has no truth group: no truth profiles are overlaid.</p>")
     sections.append(("bands", f"4. Trajectory and atmosphere, iteration {last}", figs, parts))

@@ -156,7 +156,7 @@ def run_block(spec: BlockSpec) -> dict:
     """
     from instar_dask import store
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.thread_time()
     _maybe_crash(spec)
     cases = np.arange(spec.start, spec.stop)
     with_atm = spec.inputs.atmosphere_window is not None
@@ -184,7 +184,7 @@ def run_block(spec: BlockSpec) -> dict:
         quantities = ra.quantities
         status[keep] = ra.status
         code = status_code(status, res.status_names)
-    t1 = time.perf_counter()
+    t1, c1 = time.perf_counter(), time.thread_time()
     data = {
         "cases/params": d.params,
         "cases/valid": valid.astype(np.int8),
@@ -204,7 +204,8 @@ def run_block(spec: BlockSpec) -> dict:
             data[f"profiles/{q}"] = profiles[:, :, j]
     store.write_block(spec.cube, spec.iteration, spec.start, data, spec.flag_dir, spec.block)
     return {"block": spec.block, "n": int(cases.size), "valid": int(valid.sum()),
-            "compute_s": t1 - t0, "task_s": time.perf_counter() - t0}
+            "compute_s": t1 - t0, "compute_cpu_s": c1 - c0, "task_s": time.perf_counter() - t0,
+            "task_cpu_s": time.thread_time() - c0}
 
 
 def run_nominal(spec: BlockSpec, mean: np.ndarray) -> dict:
