@@ -144,6 +144,12 @@ def synth(out, seed, no_imu_errors, no_noise, no_quantisation, no_meads_errors, 
     click.echo(f"wrote {path}")
 
 
+# Dask settings of the embedded cluster: no statistical profiler sampling the task threads every
+# 10 ms, slower system-monitor and event-loop ticks (their CPU competes with the kernels)
+QUIET_WORKERS = {"distributed.worker.profile.enabled": False, "distributed.admin.system-monitor.interval": "2s",
+                 "distributed.admin.tick.interval": "200ms", "distributed.worker.memory.monitor-interval": "1s"}
+
+
 @contextlib.contextmanager
 def _client(scheduler: str | None, scheduler_file: str | None, workers: int | None):
     """A Dask client: an existing scheduler, or an in-process LocalCluster (processes, 1 thread)."""
@@ -157,6 +163,10 @@ def _client(scheduler: str | None, scheduler_file: str | None, workers: int | No
             yield client
         return
     n = workers or os.cpu_count() or 1
+    import dask
+
+    # the kernels hold a core each for seconds: keep the workers' housekeeping threads quiet
+    dask.config.set(QUIET_WORKERS)
     with LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0") as cluster, \
             Client(cluster) as client:
         yield client
@@ -238,6 +248,31 @@ def inspect(run_dir, as_json):
     """Print a run's convergence table and final estimate with 1 sigma (vs truth if known)."""
     d = _inspect(run_dir)
     click.echo(json.dumps(d) if as_json else _format_inspect(d))
+
+
+@main.command()
+@click.argument("run_dir", type=click.Path())
+def fads(run_dir):
+    """Print a run's FADS (MEADS) results: the Table 4.6-style estimate of its first valid case
+    and the Monte Carlo spread of alpha, beta, q next to the estimator's 1-sigma.
+
+    \b
+    The FADS stage runs inside `instar-dask run` when the config has [fads] enabled = true
+    (pipelines/msl_meads.toml): once per valid case of the final iteration, with that case's
+    INSTAR velocity, hydrostatic pressure and dispersed Cp tables (method.md §8).
+    """
+    from instar_dask import open_run
+
+    run = open_run(run_dir)
+    if "fads" not in run.children:
+        click.echo(f"{run_dir}: no fads group (the run's config had no [fads] stage)", err=True)
+        sys.exit(EXIT_BAD_INPUT)
+    a = run["fads"].attrs
+    click.echo(a.get("table_4_6", ""))
+    click.echo("")
+    click.echo(a.get("spread_table", ""))
+    click.echo(f"\n{a.get('cases', '?')} cases ({a.get('cases_converged', '?')} fully converged) x "
+               f"{a.get('observations', '?')} observation times; {a.get('wall_s', float('nan')):.1f} s")
 
 
 @main.command("rerun-case")

@@ -77,6 +77,7 @@ class DispersionConfig:
     ca_L: float = 1.0  # Pinier L
     cp: bool = False  # Cp-table grid perturbation for FADS (per-case seed stored, tables built in the task)
     cp_rel_3sigma: float = 0.02  # 3-sigma relative perturbation of every Cp grid value (method.md §7)
+    cp_common_rel_3sigma: float = 0.0  # 3-sigma of one factor on all of a case's Cp tables [choice]
 
 
 @dataclass(frozen=True)
@@ -111,6 +112,27 @@ class AttributionConfig:
 
 
 @dataclass(frozen=True)
+class FadsConfig:
+    """FADS / MEADS estimator inside INSTAR (method.md §8, Figure 5.3): once per valid case of
+    the final iteration, with that case's velocity, hydrostatic pressure and Cp tables.
+    Defaults are Table 4.6's (instar_dask.fads.FadsSettings documents every choice)."""
+
+    enabled: bool = False
+    mach_mode: str = "pressure"  # "pressure": sqrt(2q/(gamma P)); "velocity": INSTAR V / a(T)
+    noise_mode: str = "data"  # "data": running-cubic residual std (§5.4.2); "apriori": sigma_p_pa
+    qbar_threshold_pa: float = 850.0  # observations where INSTAR's mean q exceeds this
+    sigma_p_pa: float = 3.0
+    sigma_p_rel: float = 0.0
+    outer_mode: str = "dissertation"  # (4.40) as printed, or "joint"
+    max_outer: int = 50
+    allow_missing_ports: bool = False  # run on the other ports when one is all-NaN
+    # per-case redraw of the pressure noise (sigma = the estimator's, through the same running
+    # mean), so the Monte Carlo also carries the error the measurement noise makes [choice]
+    noise_dispersion: bool = False
+    block_size: int = 64  # cases per estimator task
+
+
+@dataclass(frozen=True)
 class RunConfig:
     name: str = "run"
     seed: int = 0
@@ -124,6 +146,7 @@ class RunConfig:
     iterations: IterationsConfig = field(default_factory=IterationsConfig)
     storage: StorageConfig = field(default_factory=StorageConfig)
     attribution: AttributionConfig = field(default_factory=AttributionConfig)
+    fads: FadsConfig = field(default_factory=FadsConfig)
 
     def to_dict(self) -> dict:
         return _plain(dataclasses.asdict(self))
@@ -142,11 +165,14 @@ CHOICES = {
     "downselect.constraint": ("landing_site",),
     "storage.keep_profiles": ("valid", "all", "none"),
     "atmosphere.out_of_table": ("clamp", "fail"),
+    "fads.mach_mode": ("pressure", "velocity"),
+    "fads.noise_mode": ("data", "apriori"),
+    "fads.outer_mode": ("dissertation", "joint"),
 }
-POSITIVE = {"iterations.first_cases", "iterations.cases", "iterations.max_iterations", "iterations.block_size",
+POSITIVE = {"fads.block_size", "fads.sigma_p_pa", "iterations.first_cases", "iterations.cases", "iterations.max_iterations", "iterations.block_size",
             "navigation.output_cadence_s", "atmosphere.mach_tolerance", "atmosphere.max_iterations"}
-NON_NEGATIVE = {"navigation.coast_step_s", "downselect.radius_m", "dispersions.imu_sigma_scale", "seed",
-                "dispersions.ca_L", "dispersions.cp_rel_3sigma"}
+NON_NEGATIVE = {"fads.qbar_threshold_pa", "fads.sigma_p_rel", "fads.max_outer", "navigation.coast_step_s", "downselect.radius_m", "dispersions.imu_sigma_scale", "seed",
+                "dispersions.ca_L", "dispersions.cp_rel_3sigma", "dispersions.cp_common_rel_3sigma"}
 
 
 def _plain(x):

@@ -258,6 +258,10 @@ def run(lc: LoadedConfig, client, *, out: Path | None = None, overwrite: bool = 
             if not stopped:
                 gauss = _next_dispersion(store, k, plan, gauss)
             k += 1
+        if cfg.fads.enabled:
+            from instar_dask import fads_mc
+
+            fads_mc.run_stage(store, plan, rows[-1]["iteration"], client, log)
         if cfg.attribution.enabled and plan.inputs.atmosphere_window is not None:
             _attribution(store, plan, rows[-1]["iteration"], gauss, client, log)
         conv = xr.Dataset(

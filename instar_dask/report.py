@@ -1102,7 +1102,7 @@ def _fig_hist_landing(run: _Run, k: int, out: Path, gof_rows: list) -> _Figure |
 # 6. FADS (only when the store has a fads group)
 # ------------------------------------------------------------------------------------------
 
-FADS_CA = (("axial_force_coefficient", "aerodatabase at INSTAR (M, α_T)", "C0"),
+FADS_CA = (("ca_aerodb_instar", "aerodatabase at INSTAR (M, α_T)", "C0"),
            ("ca_aerodb_meads", "aerodatabase at MEADS (M, α_T)", "C1"),
            ("ca_meads", "C_A,MEADS = −m a_x / (S q∞,MEADS)", "C2"))
 
@@ -1143,7 +1143,7 @@ def _fads_section(fads, summary, out: Path):
                       "quantity stored in the fads group, vs time after t0."))
     curves = []
     for name, label, col in FADS_CA:
-        src = summary if name == "axial_force_coefficient" else fads
+        src = fads
         b = _bands(src, name) if src is not None else None
         if b is not None:
             curves.append((np.asarray(src["time"].values, float), b, label, col))
@@ -1166,8 +1166,8 @@ def _fads_section(fads, summary, out: Path):
                           "CFD database); median with the 16–84 % band over the valid cases. Agreement within the "
                           "bands supports the aerodatabase; an offset isolates an aerodynamic or air-data error."))
     else:
-        notes.append("The fads group has fewer than two of the C_A estimates (ca_meads, ca_aerodb_meads, and the "
-                     "INSTAR axial_force_coefficient), so no C_A comparison is drawn.")
+        notes.append("The fads group has fewer than two of the C_A estimates (ca_meads, ca_aerodb_meads, "
+                     "ca_aerodb_instar), so no C_A comparison is drawn.")
     return figs, notes
 
 

@@ -172,8 +172,25 @@ def cp_table_seed(seed: int, iteration: int, case: int) -> int:
     return int(ss.generate_state(1, dtype=np.uint64)[0])
 
 
-def perturb_cp_table(cp: np.ndarray, table_seed: int, rel_3sigma: float = 0.02) -> np.ndarray:
+def fads_noise_rng(seed: int, iteration: int, case: int) -> np.random.Generator:
+    """The stream of one case's MEADS pressure-noise draw in the FADS Monte Carlo (its own
+    spawn key, so switching the draw on changes no other number of the case)."""
+    return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(iteration, case, 2)))
+
+
+def perturb_cp_table(cp: np.ndarray, table_seed: int, rel_3sigma: float = 0.02,
+                     common_rel_3sigma: float = 0.0) -> np.ndarray:
     """One case's dispersed Cp tables: every grid value times (1 + N(0, (rel_3sigma/3)^2)),
-    independently (method.md §7); built inside the task from the case's seed, never stored."""
+    independently (method.md §7); built inside the task from the case's seed, never stored.
+
+    ``common_rel_3sigma`` > 0 also multiplies the whole table set (every port, every grid
+    point) by one factor (1 + N(0, (common_rel_3sigma/3)^2)) drawn after the grid values from
+    the same seed: a systematic error of the database, which the independent draws cannot
+    represent (they average out over the ports and the grid, and a common Cp scale maps one to
+    one onto q) [choice, off by default].
+    """
     rng = np.random.default_rng(np.random.SeedSequence(table_seed))
-    return cp * (1.0 + (rel_3sigma / 3.0) * rng.standard_normal(cp.shape))
+    out = cp * (1.0 + (rel_3sigma / 3.0) * rng.standard_normal(cp.shape))
+    if common_rel_3sigma > 0.0:
+        out *= 1.0 + (common_rel_3sigma / 3.0) * rng.standard_normal()
+    return out

@@ -250,16 +250,42 @@ def write_block(cube: str | Path, k: int, start: int, data: dict, flag_dir: str 
     ``data`` maps "cases/<var>" or "profiles/<var>" to an array whose first axis is the case.
     Whole chunks only (the block is the chunk), so concurrent blocks never share a chunk.
     """
-    import zarr
-
-    root = zarr.open_group(cube, mode="r+")
-    g = iteration_group(k)
-    for key, arr in data.items():
-        a = root[f"{g}/{key}"]
-        a[start:start + arr.shape[0]] = arr
+    write_rows(cube, iteration_group(k), start, data)
     flag = Path(flag_dir) / f"{block:06d}.done"
     fd = os.open(flag, os.O_CREAT | os.O_WRONLY, 0o644)
     os.close(fd)
+
+
+def write_rows(cube: str | Path, group: str, start: int, data: dict) -> None:
+    """Worker side: rows [start, start + n) of each ``group/<key>`` array (whole chunks only)."""
+    from zarr.core.sync import sync
+
+    sync(_write_rows(str(cube), group, start, data))
+
+
+def read_profile_rows(cube: str | Path, k: int, case_index: np.ndarray, names) -> dict:
+    """Profiles {name: (n, n_time)} of the given cases of iteration k (any worker)."""
+    import zarr
+
+    grp = zarr.open_group(str(cube), mode="r")[f"{iteration_group(k)}/profiles"]
+    idx = np.asarray(case_index)
+    return {n: grp[n].get_orthogonal_selection((idx, slice(None))) for n in names}
+
+
+async def _write_rows(cube: str, g: str, start: int, data: dict) -> None:
+    """All of a block's variables written concurrently (one round of zarr's I/O loop, not one
+    per variable)."""
+    import asyncio
+
+    import zarr.api.asynchronous as za
+
+    root = await za.open_group(cube, mode="r+")
+
+    async def one(key, arr):
+        a = await root.getitem(f"{g}/{key}")
+        await a.setitem(slice(start, start + arr.shape[0]), arr)
+
+    await asyncio.gather(*(one(key, arr) for key, arr in data.items()))
 
 
 def write_dataset_atomic(ds, path, *, overwrite: bool = False) -> Path:

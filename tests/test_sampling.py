@@ -55,3 +55,23 @@ def test_cp_table_perturbation_statistics_and_reproducibility():
     np.testing.assert_allclose(3 * rel.std(axis=0), 0.02, rtol=4.5 / np.sqrt(2 * n) * 1.2)
     np.testing.assert_array_equal(perturb_cp_table(cp, cp_table_seed(3, 0, 17)), cp * (1 + rel[17]))
     assert cp_table_seed(3, 0, 17) != cp_table_seed(3, 1, 17)
+
+
+def test_cp_table_common_factor_is_shared_by_every_point_and_keeps_the_grid_draws():
+    """The optional common factor: one N(0, (c/3)^2) factor on the whole table set per case
+    (its 3-sigma over many cases = c within the sampling error); the grid draws are unchanged,
+    so with c = 0 the tables are the independent-only ones bit for bit."""
+    cp = np.linspace(0.5, 1.8, 7 * 5 * 4).reshape(7, 5, 4)
+    n = 2000
+    f = []
+    for c in range(n):
+        s = cp_table_seed(3, 0, c)
+        both, grid = perturb_cp_table(cp, s, 0.02, 0.03), perturb_cp_table(cp, s, 0.02)
+        ratio = both / grid
+        np.testing.assert_allclose(ratio, ratio.flat[0], rtol=1e-13)  # one factor everywhere
+        f.append(ratio.flat[0] - 1.0)
+    f = np.asarray(f)
+    assert abs(f.mean()) < 4 * (0.01 / np.sqrt(n))
+    assert abs(3 * f.std() / 0.03 - 1.0) < 4 / np.sqrt(2 * n)
+    assert stats.normaltest(f).pvalue > 1e-3
+    np.testing.assert_array_equal(perturb_cp_table(cp, 5, 0.02, 0.0), perturb_cp_table(cp, 5, 0.02))

@@ -249,6 +249,8 @@ def atm_step(t, h, rmag, V, alpha_t, a_x, first, P_prev, rho_prev, g_prev, h_pre
     invalid = 0
     j, wy, fy = locate(ca_alpha, alpha_t)  # alpha_T is fixed during the iteration
     disp = eps * L + (1.0 - abs(eps) * L) * g_t  # Pinier factor: C~_A = C_A (1 + sigma(M) disp)
+    nd = num / den  # rho = nd / C_A
+    v_gp = V / math.sqrt(gam * P) if P > 0.0 else math.nan  # G(M) = v_gp sqrt(rho)
     i = -1
     for _ in range(max_iter):
         i, wx, fx = locate_from(ca_mach, M, i)
@@ -261,18 +263,19 @@ def atm_step(t, h, rmag, V, alpha_t, a_x, first, P_prev, rho_prev, g_prev, h_pre
             sig, dsig = sigma_ca_slope(M, cfg)
             dca = dca * (1.0 + sig * disp) + dsig * ca * disp
             ca = ca + sig * ca * disp
-        rho = num / (den * ca)
+        inv_ca = 1.0 / ca
+        rho = nd * inv_ca
         if not (rho > 0.0 and P > 0.0):
             invalid = 1
             M = math.nan
             break
-        m_new = V / math.sqrt(gam * P / rho)  # the fixed-point map G(M)
+        m_new = v_gp * math.sqrt(rho)  # the fixed-point map G(M) = V / sqrt(gamma P / rho)
         if abs(m_new - M) <= tol * m_new:
             M = m_new
             converged = 1
             break
         # Newton on G(M) - M = 0: G'(M) = -G dC_A/dM / (2 C_A); the plain map when ill-posed
-        slope = 1.0 + 0.5 * m_new * dca / ca
+        slope = 1.0 + 0.5 * m_new * dca * inv_ca
         m_next = M + (m_new - M) / slope if slope > 0.1 else m_new
         M = m_next if m_next > 0.0 else m_new
     T = P * cfg[CFG_MOLAR_MASS] / (rho * cfg[CFG_GAS_CONSTANT])
