@@ -51,6 +51,7 @@ from instar_dask.constants import (
 )
 from instar_dask.core._jit import njit
 from instar_dask.core.aero import _lerp, locate, locate_from
+from instar_dask.core.fastmath import atan2_upper
 
 MU = MARS_GM_M3_S2
 R_EQ = MARS_R_EQ_M
@@ -199,8 +200,9 @@ def flow_angles(q1, q2, q3, q4, vx, vy, vz, cb):
 
 @njit(forceinline=True)
 def total_angle(q1, q2, q3, q4, vx, vy, vz, cb):
-    """(alpha_T, |V|) only, as in :func:`flow_angles` (one atan2 instead of three inverse
-    trigonometric calls; the atmosphere needs nothing else)."""
+    """(alpha_T, |V|) only, as in :func:`flow_angles` (one inverse tangent, the polynomial one
+    of :mod:`instar_dask.core.fastmath`, instead of three libm calls; the atmosphere needs
+    nothing else)."""
     ee = q1 * q1 + q2 * q2 + q3 * q3
     s = q4 * q4 - ee
     ev2 = 2.0 * (q1 * vx + q2 * vy + q3 * vz)
@@ -212,17 +214,21 @@ def total_angle(q1, q2, q3, q4, vx, vy, vz, cb):
     v = cb[3] * xv + cb[4] * yv + cb[5] * zv
     w = cb[6] * xv + cb[7] * yv + cb[8] * zv
     vm = math.sqrt(u * u + v * v + w * w)
-    return math.atan2(math.sqrt(v * v + w * w), u), vm
+    return atan2_upper(math.sqrt(v * v + w * w), u), vm
 
 
 @njit(forceinline=True)
 def atm_step(t, h, rmag, V, alpha_t, a_x, first, P_prev, rho_prev, g_prev, h_prev, M_prev, M_prev2,
-             P0, dmass, eps, amp, freq, phase, L, cfg, mass_t, mass_kg, ca_mach, ca_alpha, ca_table):
+             P0, dmass, eps, amp, freq, phase, L, cfg, mass_t, mass_kg, ca_mach, ca_alpha, ca_table,
+             i_prev=-1, j_prev=-1):
     """One sample of the reconstruction (steps 1-6 above).
 
-    Returns (rho, P, T, Mach, qbar, C_A, g, not_converged, out_of_table, invalid); the last
-    three are 0/1 ints. ``first`` starts the hydrostatic integration at P0. The first Mach
-    guess extrapolates the last two samples' Machs linearly (``M_prev2`` NaN: the last one).
+    Returns (rho, P, T, Mach, qbar, C_A, g, not_converged, out_of_table, invalid, i, j); the
+    7th-9th are 0/1 ints, (i, j) the C_A table cell (Mach, alpha_T) of the result, to pass as
+    (i_prev, j_prev) at the next sample: the searches then walk from the last cell (the same
+    cells as a fresh search, found with a compare or two; -1: search). ``first`` starts the
+    hydrostatic integration at P0. The first Mach guess extrapolates the last two samples'
+    Machs linearly (``M_prev2`` NaN: the last one).
     """
     g = MU / (rmag * rmag)
     if first:
@@ -247,11 +253,11 @@ def atm_step(t, h, rmag, V, alpha_t, a_x, first, P_prev, rho_prev, g_prev, h_pre
     oot = 0
     converged = 0
     invalid = 0
-    j, wy, fy = locate(ca_alpha, alpha_t)  # alpha_T is fixed during the iteration
+    j, wy, fy = locate_from(ca_alpha, alpha_t, j_prev)  # alpha_T is fixed during the iteration
     disp = eps * L + (1.0 - abs(eps) * L) * g_t  # Pinier factor: C~_A = C_A (1 + sigma(M) disp)
     nd = num / den  # rho = nd / C_A
     v_gp = V / math.sqrt(gam * P) if P > 0.0 else math.nan  # G(M) = v_gp sqrt(rho)
-    i = -1
+    i = i_prev
     for _ in range(max_iter):
         i, wx, fx = locate_from(ca_mach, M, i)
         c0 = _lerp(ca_table[i, j], ca_table[i, j + 1], wy)
@@ -281,7 +287,7 @@ def atm_step(t, h, rmag, V, alpha_t, a_x, first, P_prev, rho_prev, g_prev, h_pre
     T = P * cfg[CFG_MOLAR_MASS] / (rho * cfg[CFG_GAS_CONSTANT])
     qbar = 0.5 * rho * V * V
     not_converged = 1 - converged - invalid
-    return rho, P, T, M, qbar, ca, g, not_converged, oot, invalid
+    return rho, P, T, M, qbar, ca, g, not_converged, oot, invalid, i, j
 
 
 @njit
@@ -290,6 +296,7 @@ def _atmosphere_profile(t, r, v, q, a_x, cb, cfg, mass_t, mass_kg, ca_mach, ca_a
     n = t.shape[0]
     cbt = (cb[0, 0], cb[0, 1], cb[0, 2], cb[1, 0], cb[1, 1], cb[1, 2], cb[2, 0], cb[2, 1], cb[2, 2])
     P = rho = g = h = M = M2 = math.nan
+    ci = cj = -1
     for k in range(n):
         rx, ry, rz = r[k, 0], r[k, 1], r[k, 2]
         rmag = math.sqrt(rx * rx + ry * ry + rz * rz)
@@ -299,10 +306,10 @@ def _atmosphere_profile(t, r, v, q, a_x, cb, cfg, mass_t, mass_kg, ca_mach, ca_a
         vrz = v[k, 2]
         alpha_t, vm = total_angle(q[k, 0], q[k, 1], q[k, 2], q[k, 3], vrx, vry, vrz, cbt)
         M_last = M
-        rho, P, T, M, qbar, ca, g, nc, oot, inv = atm_step(
+        rho, P, T, M, qbar, ca, g, nc, oot, inv, ci, cj = atm_step(
             t[k], hk, rmag, vm, alpha_t, a_x[k], k == 0, P, rho, g, h, M, M2,
             par[0], par[1], par[2], par[3], par[4], par[5], par[6],
-            cfg, mass_t, mass_kg, ca_mach, ca_alpha, ca_table)
+            cfg, mass_t, mass_kg, ca_mach, ca_alpha, ca_table, ci, cj)
         h = hk
         M2 = M_last
         out[k, 0] = rho

@@ -92,11 +92,12 @@ GROUP_BLOCKS = 2  # blocks integrated together over the whole arc (2 x 12 KB sta
 Y_ROW = (0, 10, 20)  # three ring-buffer slots of the state (10 rows each)
 F_ROW = (30, 37, 44)  # three slots of the derivative [dv (3), dq (4)]; dr/dt = v is read from y
 C_ROW = 51  # 24 IMU coefficients
-A_ROW = 75  # atmosphere state: P, rho, g, h, Mach, T, qbar, C_A, Mach one node earlier
-P_ROW = 84  # 7 atmosphere parameters
-Q0_ROW = 91  # the attitude at the start of the arc (junction corrections)
-ROWS = 95
-assert P_ROW + N_ATM_PARAMS <= Q0_ROW and Q0_ROW + 4 <= ROWS and C_ROW + N_IMU_COEFS == A_ROW
+A_ROW = 75  # atmosphere state: P, rho, g, h, Mach, T, qbar, C_A, Mach one node earlier, C_A cell (i, j)
+N_A = 11
+P_ROW = 86  # 7 atmosphere parameters
+Q0_ROW = 93  # the attitude at the start of the arc (junction corrections)
+ROWS = 97
+assert A_ROW + N_A <= P_ROW and P_ROW + N_ATM_PARAMS <= Q0_ROW and Q0_ROW + 4 <= ROWS and C_ROW + N_IMU_COEFS == A_ROW
 assert F_ROW[2] + 7 == C_ROW and Y_ROW[2] + 10 == F_ROW[0]
 
 
@@ -305,9 +306,9 @@ def _nav_outputs(t, y, cb):
 def _atm_lane(t, first, y, c, im, lev, LEVER, cb, st, par, cfg, mass_t, mass_kg, ca_mach,
               ca_alpha, ca_table):
     """Atmosphere update of one case at one node; st = (P, rho, g, h, Mach, Mach one node
-    earlier) of the last node.
+    earlier, C_A cell i, j (NaN: none)) of the last node.
 
-    Returns (rho, P, T, Mach, qbar, C_A, g, h, not_converged, out_of_table, invalid).
+    Returns (rho, P, T, Mach, qbar, C_A, g, h, not_converged, out_of_table, invalid, i, j).
     """
     ax, ay, az, _, _, _ = _sensed(c, im, lev, LEVER)
     a_x = cb[0] * ax + cb[1] * ay + cb[2] * az
@@ -317,11 +318,13 @@ def _atm_lane(t, first, y, c, im, lev, LEVER, cb, st, par, cfg, mass_t, mass_kg,
     vrx = y[3] + OMEGA * ry
     vry = y[4] - OMEGA * rx
     alpha_t, vm = total_angle(y[6], y[7], y[8], y[9], vrx, vry, y[5], cb)
-    rho, P, T, M, qbar, ca, g, nc, oot, inv = atm_step(
+    ci = int(st[6]) if st[6] == st[6] else -1
+    cj = int(st[7]) if st[7] == st[7] else -1
+    rho, P, T, M, qbar, ca, g, nc, oot, inv, ci, cj = atm_step(
         t, h, rmag, vm, alpha_t, a_x, first, st[0], st[1], st[2], st[3], st[4], st[5],
         par[0], par[1], par[2], par[3], par[4], par[5], par[6],
-        cfg, mass_t, mass_kg, ca_mach, ca_alpha, ca_table)
-    return rho, P, T, M, qbar, ca, g, h, nc, oot, inv
+        cfg, mass_t, mass_kg, ca_mach, ca_alpha, ca_table, ci, cj)
+    return rho, P, T, M, qbar, ca, g, h, nc, oot, inv, ci, cj
 
 
 @njit(forceinline=True)
@@ -406,7 +409,7 @@ def _one_post(k, Y, cur, node_time, node_imu, c, lev, lever_on, cb, out_nodes, j
     y = _row10(Y, cur)
     if in_atm:
         im = _tuple9(node_imu[k])
-        st = (ast[0], ast[1], ast[2], ast[3], ast[4], ast[8])
+        st = (ast[0], ast[1], ast[2], ast[3], ast[4], ast[8], ast[9], ast[10])
         r = _atm_lane(node_time[k], k == atm_nodes[0], y, c, im, lev, lever_on, cb, st, par,
                       cfg, mass_t, mass_kg, ca_mach, ca_alpha, ca_table)
         ast[8] = ast[4]
@@ -418,6 +421,8 @@ def _one_post(k, Y, cur, node_time, node_imu, c, lev, lever_on, cb, out_nodes, j
         ast[5] = r[2]
         ast[6] = r[4]
         ast[7] = r[5]
+        ast[9] = r[11]
+        ast[10] = r[12]
         status[1] += 1
         status[2] += r[8]
         status[3] += r[9]
@@ -451,7 +456,7 @@ def _navigate_one(node_imu, node_time, seg_nodes, seg_h, seg_corr, x0, coef, C, 
     par = (par_a[0], par_a[1], par_a[2], par_a[3], par_a[4], par_a[5], par_a[6])
     Y = np.empty((3, 10))
     F = np.empty((3, 7))
-    ast = np.full(9, math.nan)  # P, rho, g, h, Mach, T, qbar, C_A, Mach one node earlier
+    ast = np.full(N_A, math.nan)  # P, rho, g, h, Mach, T, qbar, C_A, Mach one node earlier, cell i, j
     for j in range(10):
         Y[2, j] = x0[j]
     cur = np.int64(2)
@@ -567,7 +572,7 @@ def _blk_init(W, b0, b1, x0, coef, atm_par):
                 W[o + (Y_ROW[2] + j) * V] = x0[i, j]
             for j in range(N_IMU_COEFS):
                 W[o + (C_ROW + j) * V] = coef[i, j]
-            for j in range(9):
+            for j in range(N_A):
                 W[o + (A_ROW + j) * V] = math.nan
             for j in range(N_ATM_PARAMS):
                 W[o + (P_ROW + j) * V] = atm_par[i, j]
@@ -629,7 +634,8 @@ def _blk_post(k, W, b0, b1, cur, node_time, node_imu, lev, lever_on, cb, out_nod
                 c = _tuple24(W[o + C_ROW * V: o + (C_ROW + N_IMU_COEFS) * V: V])
                 y = _ld10(W, o + Y_ROW[cur] * V)
                 a = o + A_ROW * V
-                st = (W[a], W[a + V], W[a + 2 * V], W[a + 3 * V], W[a + 4 * V], W[a + 8 * V])
+                st = (W[a], W[a + V], W[a + 2 * V], W[a + 3 * V], W[a + 4 * V], W[a + 8 * V],
+                      W[a + 9 * V], W[a + 10 * V])
                 p = o + P_ROW * V
                 par = (W[p], W[p + V], W[p + 2 * V], W[p + 3 * V], W[p + 4 * V], W[p + 5 * V],
                        W[p + 6 * V])
@@ -644,6 +650,8 @@ def _blk_post(k, W, b0, b1, cur, node_time, node_imu, lev, lever_on, cb, out_nod
                 W[a + 5 * V] = r[2]
                 W[a + 6 * V] = r[4]
                 W[a + 7 * V] = r[5]
+                W[a + 9 * V] = r[11]
+                W[a + 10 * V] = r[12]
                 status[i, 1] += 1
                 status[i, 2] += r[8]
                 status[i, 3] += r[9]

@@ -1,0 +1,45 @@
+"""The polynomial inverse tangent of the hot loops against libm's atan2."""
+
+import math
+
+import numpy as np
+from numba import njit
+
+from instar_dask.core.fastmath import atan2_upper, atan_nonneg
+
+
+@njit
+def _many(y, x):
+    out = np.empty(y.size)
+    for i in range(y.size):
+        out[i] = atan2_upper(y[i], x[i])
+    return out
+
+
+@njit
+def _atan(x):
+    out = np.empty(x.size)
+    for i in range(x.size):
+        out[i] = atan_nonneg(x[i])
+    return out
+
+
+def test_matches_libm_atan2_to_a_few_ulp_over_the_upper_half_plane():
+    rng = np.random.default_rng(4)
+    ang = rng.uniform(0.0, math.pi, 200_000)
+    r = 10.0 ** rng.uniform(-3, 5, ang.size)
+    y, x = np.abs(r * np.sin(ang)), r * np.cos(ang)
+    ref = np.arctan2(y, x)
+    got = _many(y, x)
+    assert np.max(np.abs(got - ref) / np.maximum(np.abs(ref), 1e-300)) < 4e-16
+    # every reduction branch, near its boundaries, and the limits
+    t = np.concatenate([np.linspace(0, 3, 30001), [0.66, np.nextafter(0.66, 1), 2.41421356237309504880,
+                                                   1e3, 1e300, np.inf]])
+    np.testing.assert_allclose(_atan(t), np.arctan(t), rtol=3e-16, atol=0)
+
+
+def test_axes_and_nan():
+    got = _many(np.array([0.0, 1.0, 0.0, 1.0, np.nan, 1.0]), np.array([1.0, 0.0, -1.0, -1e-300, 1.0, np.nan]))
+    assert got[0] == 0.0 and got[1] == math.pi / 2 and got[2] == math.pi
+    assert abs(got[3] - math.pi / 2) < 1e-15
+    assert np.isnan(got[4]) and np.isnan(got[5])
