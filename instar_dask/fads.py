@@ -231,7 +231,12 @@ def running_mean(pressure, window: int = 3):
     h = window // 2
     out = np.empty_like(p)
     n = p.shape[0]
-    for k in range(n):
+    if n > 2 * h:  # the interior: the window's rows summed in order, as mean(axis=0) does
+        acc = p[0:n - 2 * h].copy()
+        for off in range(1, 2 * h + 1):
+            acc += p[off:n - 2 * h + off]
+        out[h:n - h] = acc / window
+    for k in list(range(min(h, n))) + list(range(max(n - h, h), n)):  # the shrinking ends
         r = min(h, k, n - 1 - k)
         out[k] = p[k - r:k + r + 1].mean(axis=0)
     return out

@@ -360,3 +360,16 @@ def test_derived_parameters_reproduce_the_truths_relations(synth_flight, tables)
     print(f"C_A,ADB / C_A,true - 1: {np.round(100 * dev, 2)} %")
     assert d["ca_adb_out_of_table"] == 0 and np.all(np.abs(dev) < 0.05) and np.any(np.abs(dev) > 0.01)
     np.testing.assert_allclose(d["alpha_t"], np.arccos(np.cos(x[:, 0]) * np.cos(x[:, 1])), rtol=1e-12)
+
+
+def test_running_mean_is_the_windowed_mean_of_every_row_bit_for_bit():
+    """The vectorised interior and the shrinking ends equal mean(axis=0) over each centred
+    window (NaN inside a window gives NaN), for short and long records."""
+    rng = np.random.default_rng(1)
+    for n in (1, 2, 3, 4, 6, 7, 40, 1133):
+        for w in (1, 3, 5, 7):
+            x = rng.normal(1000.0, 50.0, (n, 7))
+            x[rng.random((n, 7)) < 0.01] = np.nan
+            h = w // 2
+            ref = np.stack([x[k - min(h, k, n - 1 - k):k + min(h, k, n - 1 - k) + 1].mean(axis=0) for k in range(n)])
+            np.testing.assert_array_equal(fads.running_mean(x, w), ref)

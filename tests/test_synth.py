@@ -120,12 +120,12 @@ def test_reintegrating_the_perfect_imu_lands_on_the_truth(perfect_flight):
     assert dr[-1] < 1.0 and dv.max() < 1e-2 and 2 * np.arccos(min(dq.min(), 1.0)) < 1e-4
 
 
-def test_same_seed_is_bit_identical_and_other_seed_differs():
+def test_same_seed_is_bit_identical_and_other_seed_differs(synth_flight):
     s = SynthSettings(seed=3, truth_step_s=0.0025)
     a, b = generate(s), generate(s)
     for group in ("/", "truth"):
         xr.testing.assert_identical(a[group].to_dataset(), b[group].to_dataset())
-    c = generate(SynthSettings(seed=4, truth_step_s=0.0025))
+    c = synth_flight  # the session's seed-1 flight: another seed
     assert not np.array_equal(a["truth"]["initial_state"].values, c["truth"]["initial_state"].values)
     assert not np.array_equal(a["truth"]["imu_errors"].values, c["truth"]["imu_errors"].values)
 

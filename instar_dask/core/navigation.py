@@ -589,7 +589,7 @@ def _blk_start(W, b0, b1, cur, n0, node_imu, lev, lever_on, corr, restart):
     for b in range(b0, b1):
         for l in range(V):
             o = b * (ROWS * V) + l
-            c = _tuple24(W[o + C_ROW * V: o + (C_ROW + N_IMU_COEFS) * V: V])
+            c = _ld24(W, o + C_ROW * V)
             y = _ld10(W, o + Y_ROW[cur] * V)
             if restart:
                 q0 = (W[o + Q0_ROW * V], W[o + (Q0_ROW + 1) * V], W[o + (Q0_ROW + 2) * V],
@@ -608,7 +608,7 @@ def _blk_rk4(W, b0, b1, src, dst, h, im0, im1, lev, lever_on):
     for b in range(b0, b1):
         for l in range(V):
             o = b * (ROWS * V) + l
-            c = _tuple24(W[o + C_ROW * V: o + (C_ROW + N_IMU_COEFS) * V: V])
+            c = _ld24(W, o + C_ROW * V)
             y = _ld10(W, o + Y_ROW[src] * V)
             r = _rk4(h, c, y, im0, im1, lev, lever_on)
             for j in range(10):
@@ -631,7 +631,7 @@ def _blk_post(k, W, b0, b1, cur, node_time, node_imu, lev, lever_on, cb, out_nod
             for l in range(V):
                 o = b * (ROWS * V) + l
                 i = b * V + l
-                c = _tuple24(W[o + C_ROW * V: o + (C_ROW + N_IMU_COEFS) * V: V])
+                c = _ld24(W, o + C_ROW * V)
                 y = _ld10(W, o + Y_ROW[cur] * V)
                 a = o + A_ROW * V
                 st = (W[a], W[a + V], W[a + 2 * V], W[a + 3 * V], W[a + 4 * V], W[a + 8 * V],
