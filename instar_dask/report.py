@@ -1102,6 +1102,9 @@ def _fig_hist_landing(run: _Run, k: int, out: Path, gof_rows: list) -> _Figure |
 # 6. FADS (only when the store has a fads group)
 # ------------------------------------------------------------------------------------------
 
+# panel order of the FADS figure: the estimator's local parameters, then what is derived from them
+FADS_ORDER = ("alpha", "beta", "qbar", "p_inf", "mach_meads", "temperature_meads", "density_meads",
+              "density_instar", "ca_meads", "ca_aerodb_meads", "ca_aerodb_instar")
 FADS_CA = (("ca_aerodb_instar", "aerodatabase at INSTAR (M, α_T)", "C0"),
            ("ca_aerodb_meads", "aerodatabase at MEADS (M, α_T)", "C1"),
            ("ca_meads", "C_A,MEADS = −m a_x / (S q∞,MEADS)", "C2"))
@@ -1114,6 +1117,7 @@ def _fads_section(fads, summary, out: Path):
                     "estimates and the three-way C_A comparison are not shown."]
     figs, notes = [], []
     bandvars = [v for v in fads.data_vars if set(fads[v].dims) == {"stat", "time"} and _bands(fads, v) is not None]
+    bandvars.sort(key=lambda v: (FADS_ORDER.index(v) if v in FADS_ORDER else len(FADS_ORDER), str(v)))
     if not bandvars:
         return [], [f"The store's <code>fads</code> group holds no (stat, time) statistics this report can draw "
                     f"(variables: {html.escape(', '.join(map(str, fads.data_vars)) or 'none')})."]
@@ -1124,10 +1128,15 @@ def _fads_section(fads, summary, out: Path):
     axes = np.atleast_2d(fig.subplots(nrow, ncol, sharex=True)).ravel()
     for ax, v in zip(axes, bandvars, strict=False):
         b = _bands(fads, v)
+        units = str(fads[v].attrs.get("units", ""))
+        scale = 1.0
+        if units == "rad":  # angles are read in degrees
+            scale, units = 180.0 / math.pi, "deg"
         ok = _finite_window(t, b["p50"])
-        _draw_band(ax, t[ok], {kk: x[ok] for kk, x in b.items()}, labels=ax is axes[0])
-        ax.set_title(str(v), fontsize=9)
-        ax.set_ylabel(str(fads[v].attrs.get("units", "")))
+        _draw_band(ax, t[ok], {kk: scale * x[ok] for kk, x in b.items()}, labels=ax is axes[0])
+        title = f"{v}: {fads[v].attrs.get('long_name', '')}"
+        ax.set_title(title if len(title) <= 58 else title[:57] + "…", fontsize=9)
+        ax.set_ylabel(units)
         ax.grid(alpha=0.3)
     for ax in axes[len(bandvars):]:
         ax.set_visible(False)
