@@ -73,19 +73,22 @@ def noisy_pressures(obs_pressure: np.ndarray, obs_sigma: np.ndarray, seed: int, 
 
 def run_fads_block(aerodb_path: str, cube: str, k: int, rows: tuple[int, int], cases: np.ndarray,
                    cp_seeds, obs_time: np.ndarray, obs_pressure: np.ndarray, obs_sigma: np.ndarray,
-                   profile_time: np.ndarray, settings, noise_seed: int | None = None) -> dict:
-    """Task: the estimator for the given cases of iteration k (their profiles read from the
-    store), written into rows [rows[0], rows[1]) of ``fads/cases``; returns small counts.
-    ``noise_seed``: redraw the pressure noise per case (:func:`noisy_pressures`); None: every
-    case sees the observations as they are."""
+                   spec, params: np.ndarray, settings, noise_seed: int | None = None) -> dict:
+    """Task: the estimator for the given cases of iteration k, written into rows
+    [rows[0], rows[1]) of ``fads/cases``; returns small counts. Each case's INSTAR velocity,
+    pressure, temperature, flow angles and C_A at the MEADS time tags come from integrating its
+    realised parameters ``params`` (n, p) again (``rounds.quantities_at_times``, bit for bit the
+    stored trajectory), not from the stored profiles, whose cadence would alias the attitude
+    oscillation. ``noise_seed``: redraw the pressure noise per case (:func:`noisy_pressures`);
+    None: every case sees the observations as they are."""
     from instar_dask import store
     from instar_dask.aerodb import load_aerodb
-    from instar_dask.fads import aerodatabase_ca, derived_parameters, estimate_batch, profiles_at
+    from instar_dask.fads import aerodatabase_ca, derived_parameters, estimate_batch
+    from instar_dask.rounds import quantities_at_times
 
     t0, c0 = time.perf_counter(), time.thread_time()
     tables = load_aerodb(aerodb_path)
-    prof = store.read_profile_rows(cube, k, cases, PROFILE_NAMES)
-    at = {q: profiles_at(obs_time, profile_time, prof[q]) for q in PROFILE_NAMES}
+    at = quantities_at_times(spec, params, obs_time, PROFILE_NAMES)
     speed = np.sqrt(at["v_rel_x"] ** 2 + at["v_rel_y"] ** 2 + at["v_rel_z"] ** 2)
     x_start = np.stack([at["alpha"][:, 0], at["beta"][:, 0], at["dynamic_pressure"][:, 0], at["pressure"][:, 0]], axis=1)
     y = obs_pressure if noise_seed is None else noisy_pressures(obs_pressure, obs_sigma, noise_seed, k, cases,
@@ -185,8 +188,9 @@ def spread_table(ds, times=None) -> str:
     return "\n".join(lines)
 
 
-def run_stage(store, plan, k: int, client, log) -> None:
-    """The FADS Monte Carlo for the valid cases of iteration k (see the module docstring)."""
+def run_stage(store, plan, k: int, gauss, client, log) -> None:
+    """The FADS Monte Carlo for the valid cases of iteration k, whose dispersion was ``gauss``
+    (see the module docstring)."""
     import xarray as xr
 
     from instar_dask.fads import FadsResult, prepare_meads, summary_table
@@ -204,7 +208,7 @@ def run_stage(store, plan, k: int, client, log) -> None:
     summ = xr.open_zarr(store.cube, group=f"{g}/summary", consolidated=False)
     obs = prepare_meads(tree["meads_time"].values, tree["meads_pressure"].values, qbar_time=summ["time"].values,
                         qbar=summ["dynamic_pressure"].sel(stat="mean").values, settings=s)
-    c = store.read_cases(k, ["valid"] + (["cp_seed"] if plan.lc.config.dispersions.cp else []))
+    c = store.read_cases(k, ["valid", "params"] + (["cp_seed"] if plan.lc.config.dispersions.cp else []))
     cases = np.flatnonzero(c["valid"] == 1)
     seeds = c["cp_seed"][cases] if "cp_seed" in c else None
     n = cases.size
@@ -214,11 +218,12 @@ def run_stage(store, plan, k: int, client, log) -> None:
     _template(store, n, obs.time, cases, B)
     sigma = obs.sigma(s)
     noise_seed = int(plan.lc.config.seed) if cfg.noise_dispersion else None
-    ptime = np.asarray(summ["time"].values)
+    params = c["params"][cases]
+    spec = plan.specs(store, k, gauss)[0]
     t0 = time.perf_counter()
     futures = [client.submit(run_fads_block, str(plan.aerodb_path), str(store.cube), k, (i, min(n, i + B)),
                              cases[i:i + B], None if seeds is None else seeds[i:i + B], obs.time, obs.pressure,
-                             sigma, ptime, s, noise_seed, pure=False) for i in range(0, n, B)]
+                             sigma, spec, params[i:i + B], s, noise_seed, pure=False) for i in range(0, n, B)]
     res = client.gather(futures)
     wall = time.perf_counter() - t0
     ds = summarise(store, n)

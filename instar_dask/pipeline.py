@@ -261,7 +261,7 @@ def run(lc: LoadedConfig, client, *, out: Path | None = None, overwrite: bool = 
         if cfg.fads.enabled:
             from instar_dask import fads_mc
 
-            fads_mc.run_stage(store, plan, rows[-1]["iteration"], client, log)
+            fads_mc.run_stage(store, plan, rows[-1]["iteration"], gauss, client, log)
         if cfg.attribution.enabled and plan.inputs.atmosphere_window is not None:
             _attribution(store, plan, rows[-1]["iteration"], gauss, client, log)
         conv = xr.Dataset(

@@ -103,3 +103,45 @@ def test_meads_ca_is_independent_of_the_cfd_ca_dispersion(fads_runs):
     r_imu = rel_spread(on, "density_instar") / rel_spread(off, "density_instar")
     assert 0.8 < r_meads < 1.25  # same cases, same Cp tables: C_A,MEADS does not see the C_A draws
     assert r_imu > 2.0  # the IMU-derived density carries the C_A uncertainty
+
+
+def test_instar_quantities_at_the_meads_tags_follow_the_attitude_oscillation(fads_runs, synth_flight, synth_flight_path,
+                                                                            tmp_path):
+    """The FADS stage integrates each case again to get its INSTAR quantities at the 8 Hz MEADS
+    tags: at the stored output steps they equal the stored profiles bit for bit, and between
+    them they follow the truth's 1.1 Hz attitude oscillation, which the 1 s profiles alias."""
+    from pathlib import Path
+
+    from instar_dask.config import load_config
+    from instar_dask.fads import profiles_at
+    from instar_dask.pipeline import Plan
+    from instar_dask.rounds import quantities_at_times
+
+    run_dir = fads_runs["true"][0]
+    run = open_run(run_dir)
+    last = sorted(k for k in run.children if k.startswith("iteration_"))[-1]
+    cases = run[f"{last}/cases"].to_dataset()
+    valid = np.flatnonzero(cases["valid"].values == 1)[:3]
+    params = cases["params"].values[valid]
+    cfg = Path(str(run_dir).replace("run_fads_ca_true", "fads_ca_true.toml"))
+    plan = Plan(load_config(cfg), Path(synth_flight_path))
+
+    class FakeStore:
+        class paths:
+            staging = tmp_path / "staging"
+        cube = str(tmp_path / "cube.zarr")
+
+    spec = plan.specs(FakeStore, int(last.split("_")[1]), plan.apriori)[0]
+    prof = run[f"{last}/profiles"].to_dataset()
+    pt = prof["time"].values
+    inside = pt[(pt > 590.0) & (pt < 700.0)]
+    got = quantities_at_times(spec, params, inside, ("alpha", "density"))
+    stored = prof.sel(time=inside)
+    for q in ("alpha", "density"):
+        np.testing.assert_array_equal(got[q], stored[q].values[valid], err_msg=q)
+    t = np.arange(600.0, 640.0, 0.125)
+    fine = quantities_at_times(spec, params, t, ("alpha",))["alpha"]
+    coarse = profiles_at(t, pt, prof["alpha"].values[valid])
+    truth = np.interp(t, synth_flight["truth"]["time"].values, synth_flight["truth"]["alpha"].values)
+    rms = lambda x: float(np.sqrt(np.mean(np.degrees(x - truth) ** 2, axis=-1)).max())  # noqa: E731
+    assert rms(fine) < 0.1 < 2 * rms(fine) < rms(coarse)
