@@ -263,15 +263,6 @@ def write_rows(cube: str | Path, group: str, start: int, data: dict) -> None:
     sync(_write_rows(str(cube), group, start, data))
 
 
-def read_profile_rows(cube: str | Path, k: int, case_index: np.ndarray, names) -> dict:
-    """Profiles {name: (n, n_time)} of the given cases of iteration k (any worker)."""
-    import zarr
-
-    grp = zarr.open_group(str(cube), mode="r")[f"{iteration_group(k)}/profiles"]
-    idx = np.asarray(case_index)
-    return {n: grp[n].get_orthogonal_selection((idx, slice(None))) for n in names}
-
-
 async def _write_rows(cube: str, g: str, start: int, data: dict) -> None:
     """All of a block's variables written concurrently (one round of zarr's I/O loop, not one
     per variable)."""

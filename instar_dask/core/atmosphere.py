@@ -50,7 +50,7 @@ from instar_dask.constants import (
     MARS_R_EQ_M,
 )
 from instar_dask.core._jit import njit
-from instar_dask.core.aero import _lerp, locate, locate_from
+from instar_dask.core.aero import _lerp, locate_from
 from instar_dask.core.fastmath import atan2_upper
 
 MU = MARS_GM_M3_S2
