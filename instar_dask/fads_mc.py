@@ -1,8 +1,11 @@
 """FADS inside INSTAR (method.md §8, the dissertation's Figure 5.3): the MEADS minimum-variance
 estimator run once per valid case of the final landing-site iteration, with that case's
-planet-relative speed, hydrostatic pressure and temperature profiles and its own dispersed Cp
-tables (``cases/cp_seed``), so the FADS solutions are themselves Monte Carlo dispersed. The
-results never feed back into the trajectory.
+planet-relative speed, hydrostatic pressure and temperature and its own dispersed Cp tables
+(``cases/cp_seed``), so the FADS solutions are themselves Monte Carlo dispersed. The INSTAR
+quantities at the 8 Hz MEADS tags come from integrating each case's realised parameters again
+(bit for bit its stored trajectory), not from the 1 s profiles; optionally each case also
+redraws the pressure noise (``[fads] noise_dispersion``). The results never feed back into the
+trajectory.
 
 Store layout (root group ``fads``): ``fads/cases`` (``fcase``, ``obs_time``) per-case solutions
 (alpha, beta, q, P, their consider and noise-only 1-sigma, status) and derived parameters (eq.
