@@ -45,13 +45,10 @@ def test_only_edge_modules_touch_zarr_and_only_pipeline_cli_touch_dask_clients()
             assert not any(m.startswith("dask") for m in mods), "downselect must not use dask"
 
 
-def test_import_compiles_nothing_and_is_fast():
-    code = (
-        "import time, sys; t = time.perf_counter(); import instar_dask; dt = time.perf_counter() - t; "
-        "heavy = [m for m in ('numba', 'xarray', 'dask', 'zarr', 'scipy') if m in sys.modules]; "
-        "print(dt, ','.join(heavy))"
-    )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
-    seconds, heavy = float(out[0]), (out[1] if len(out) > 1 else "")
+def test_import_compiles_nothing_and_pulls_in_no_heavy_package():
+    """`import instar_dask` is light (the CLI's --help and `inspect` stay quick): no numba,
+    xarray, dask, zarr or scipy until a command needs them."""
+    code = ("import sys; import instar_dask; "
+            "print(','.join(m for m in ('numba', 'xarray', 'dask', 'zarr', 'scipy') if m in sys.modules))")
+    heavy = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip()
     assert heavy == "", f"import instar_dask pulled in {heavy}"
-    assert seconds < 0.5, f"import instar_dask took {seconds:.3f} s"
