@@ -27,7 +27,6 @@ from instar_dask.bands import STAT_NAMES, bands
 PROFILE_NAMES = ("alpha", "beta", "dynamic_pressure", "pressure", "temperature", "density", "mach",
                  "alpha_total", "axial_force_coefficient", "v_rel_x", "v_rel_y", "v_rel_z")
 LOCAL = ("alpha", "beta", "qbar", "p_inf")
-LOCAL_UNITS = ("rad", "rad", "Pa", "Pa")
 # per-case, per-time outputs: name -> (units, long name)
 OUTPUTS = {
     "alpha": ("rad", "MEADS angle of attack"), "beta": ("rad", "MEADS sideslip angle"),
