@@ -64,37 +64,48 @@ def minimal_flight(msl):
 DEG = math.pi / 180
 
 
-def _flight(tmp_path_factory, name, settings):
-    """Generate a synthetic flight once per session (or reuse $INSTAR_TEST_FLIGHTS/<name>)."""
+def _family():
+    """The session's synthetic flights: seed 1 with every error source, with perfect sensors,
+    and with sensor noise only. One truth trajectory: they differ only in their sensors."""
+    from instar_dask.synth.generator import SynthSettings
+
+    s = SynthSettings(seed=1)
+    return {"seed1": s, "seed1_perfect": s.perfect(),
+            "seed1_noise_only": SynthSettings(seed=1, imu_errors=False, meads_errors=False,
+                                              landing_site_error=False, p0_error=False)}
+
+
+@pytest.fixture(scope="session")
+def flight_paths(tmp_path_factory):
+    """name -> path of the :func:`_family` flights, generated together once per session (or
+    reused from $INSTAR_TEST_FLIGHTS/<name>.zarr)."""
     import os
     from pathlib import Path
 
     from instar_dask.flight import write_flight
-    from instar_dask.synth.generator import generate
+    from instar_dask.synth.generator import generate_family
 
     cache = os.environ.get("INSTAR_TEST_FLIGHTS")
     root = Path(cache) if cache else tmp_path_factory.getbasetemp() / "flights"
     root.mkdir(parents=True, exist_ok=True)
-    path = root / f"{name}.zarr"
-    if not path.exists():
-        write_flight(generate(settings, progress=False), path)
-    return path
+    paths = {name: root / f"{name}.zarr" for name in _family()}
+    missing = [name for name, p in paths.items() if not p.exists()]
+    if missing:
+        for name, tree in zip(missing, generate_family([_family()[n] for n in missing], progress=False), strict=True):
+            write_flight(tree, paths[name])
+    return paths
 
 
 @pytest.fixture(scope="session")
-def synth_flight_path(tmp_path_factory):
+def synth_flight_path(flight_paths):
     """The default synthetic flight (seed 1, every error source on)."""
-    from instar_dask.synth.generator import SynthSettings
-
-    return _flight(tmp_path_factory, "seed1", SynthSettings(seed=1))
+    return flight_paths["seed1"]
 
 
 @pytest.fixture(scope="session")
-def perfect_flight_path(tmp_path_factory):
+def perfect_flight_path(flight_paths):
     """Seed 1 with perfect sensors (no IMU errors, noise or quantisation)."""
-    from instar_dask.synth.generator import SynthSettings
-
-    return _flight(tmp_path_factory, "seed1_perfect", SynthSettings(seed=1).perfect())
+    return flight_paths["seed1_perfect"]
 
 
 @pytest.fixture(scope="session")
@@ -164,10 +175,8 @@ def smoke_run_path(smoke_run):
 
 
 @pytest.fixture(scope="session")
-def noise_only_flight(tmp_path_factory):
+def noise_only_flight(flight_paths):
     """Seed 1 with IMU noise, random walk and quantisation but no bias/scale/misalignment."""
     from instar_dask.flight import load_flight
-    from instar_dask.synth.generator import SynthSettings
 
-    s = SynthSettings(seed=1, imu_errors=False, meads_errors=False, landing_site_error=False, p0_error=False)
-    return load_flight(_flight(tmp_path_factory, "seed1_noise_only", s))
+    return load_flight(flight_paths["seed1_noise_only"])

@@ -20,7 +20,7 @@ from instar_dask.synth.atmosphere import (
     TEMPERATURE_ANCHORS,
     build_truth_atmosphere,
 )
-from instar_dask.synth.generator import SynthSettings, generate
+from instar_dask.synth.generator import SynthSettings, generate, generate_family
 from instar_dask.synth.sensors import corrupt, error_matrix, integrating_sensor
 
 
@@ -121,13 +121,30 @@ def test_reintegrating_the_perfect_imu_lands_on_the_truth(perfect_flight):
 
 
 def test_same_seed_is_bit_identical_and_other_seed_differs(synth_flight):
-    s = SynthSettings(seed=3, truth_step_s=0.0025)
-    a, b = generate(s), generate(s)
+    # without the bank-profile shooting and with a coarser truth step, to keep it short: the
+    # shooting is a deterministic least-squares solve on the same integrator
+    s = SynthSettings(seed=3, truth_step_s=0.0025, shoot=False)
+    a = generate(s)
+    b, p = generate_family([s, s.perfect()])  # b flown again; p shares its trajectory
     for group in ("/", "truth"):
         xr.testing.assert_identical(a[group].to_dataset(), b[group].to_dataset())
+    # the family's perfect-sensor member: the same truth trajectory, error-free sensors
+    for v in ("time", "position", "velocity", "attitude", "density", "sensed_acceleration", "initial_state"):
+        np.testing.assert_array_equal(p["truth"][v].values, a["truth"][v].values)
+    assert not p["truth"]["imu_errors"].values.any() and a["truth"]["imu_errors"].values.any()
+    assert not np.array_equal(p["specific_force"].values, a["specific_force"].values)
+    assert p.attrs["synth_settings"] == s.perfect().to_json()
     c = synth_flight  # the session's seed-1 flight: another seed
     assert not np.array_equal(a["truth"]["initial_state"].values, c["truth"]["initial_state"].values)
     assert not np.array_equal(a["truth"]["imu_errors"].values, c["truth"]["imu_errors"].values)
+
+
+def test_trajectory_settings_leave_out_only_the_sensors():
+    s = SynthSettings(seed=5)
+    assert s.perfect().trajectory_settings() == s.trajectory_settings()
+    assert SynthSettings(seed=5, meads_noise_pa=9.0).trajectory_settings() == s.trajectory_settings()
+    for change in ({"seed": 6}, {"truth_step_s": 0.0025}, {"shoot": False}, {"ca_deviation_hypersonic": 0.0}):
+        assert SynthSettings(**{"seed": 5, **change}).trajectory_settings() != s.trajectory_settings()
 
 
 def test_truth_atmosphere_anchors_and_hydrostatics():

@@ -92,6 +92,20 @@ class SynthSettings:
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self), sort_keys=True)
 
+    def trajectory_settings(self) -> SynthSettings:
+        """These settings with every sensor-only field at its default: two settings with equal
+        trajectory settings fly the same truth trajectory (only their sensors differ)."""
+        defaults = {f.name: f.default for f in dataclasses.fields(SynthSettings) if f.name in SENSOR_FIELDS}
+        return dataclasses.replace(self, **defaults)
+
+
+# fields that only act on the sensors, not on the truth trajectory
+SENSOR_FIELDS = ("imu_errors", "imu_readout_noise", "imu_random_walk", "quantisation", "meads_errors",
+                 "meads_noise", "meads_time_jitter", "landing_site_error", "p0_error",
+                 "angle_random_walk_deg_sqrt_h", "velocity_random_walk_m_s_sqrt_h", "meads_noise_pa",
+                 "transducer_sigma", "landing_error_sigma_m", "cp_deviation_hypersonic",
+                 "cp_deviation_supersonic", "meads_start_s", "p0_time_s")
+
 
 def _rng(seed: int, stream: str) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(STREAMS.index(stream),)))
@@ -248,137 +262,179 @@ def body_rates(q, h):
     return 2.0 * np.einsum("nij,ni->nj", xi, dq)
 
 
+@dataclass
+class _Trajectory:
+    """The truth trajectory of a flight, before any sensor (shared by settings whose
+    ``trajectory_settings()`` are equal)."""
+
+    imu_t: np.ndarray
+    truth: dict
+    f_avg: np.ndarray
+    w_avg: np.ndarray
+    gp: np.ndarray
+    miss_bs: float
+
+
+def _trajectory(s: SynthSettings, msl: MslData, bar) -> _Trajectory:
+    st, ev = msl.initial_state, msl.timeline
+    # --- truth initial state ----------------------------------------------------------
+    x0 = st.value.copy()
+    if s.disperse_initial_state:
+        w, V = np.linalg.eigh(st.covariance)
+        x0 = x0 + V @ (np.sqrt(np.clip(w, 0, None)) * _rng(s.seed, "initial_state").standard_normal(9))
+    q_init = euler321_to_quat(*x0[6:9])
+    model = truth_model(msl, s, q_init)
+    h = s.truth_step_s
+    t_start, t_bs = st.epoch_s, ev["backshell_separation"]
+    t_pd, t_cr, t_td = ev["powered_descent"], ev["skycrane_start"], ev["touchdown"]
+    site = msl.landing_site.measured_imu
+    site_F = areocentric_to_cartesian(site.latitude_rad, site.east_longitude_rad, site.radius_m)
+    y0 = np.concatenate([x0[:3], x0[3:6]])
+    # --- shooting on the bank profile (coarse step) -----------------------------------
+    bar.advance(2, "synth: shooting bank profile")
+    h_s = 10 * h
+    t_cache = 400.0  # far above the atmosphere: the shooting parameters act later
+    Yg, _ = dyn.integrate(y0, t_start, h_s, int(round((t_cache - t_start) / h_s)), *model.args(), False)
+    miss_bs = float("nan")
+    if s.shoot:
+        x, miss_bs = _shoot(model, Yg[-1], t_cache, t_bs, site_F, h_s, s.backshell_height_m, bar)
+        model.gp[att.G_SIG_RC], model.gp[att.G_SIG_HA], model.gp[att.G_SIG_PRE] = x
+    # powered-descent heading: keep the azimuth of +x_DS at backshell separation (small slew)
+    Yb, _ = dyn.integrate(Yg[-1], t_cache, h_s, int(round((t_bs - t_cache) / h_s)), *model.args(), False)
+    model.gp[att.G_NADIR_AZ] = att.azimuth_of(att.guidance_dcm(t_bs, Yb[-1, :3], Yb[-1, 3:], model.gp), Yb[-1, :3])
+    bar.done = 60.0
+    # --- truth: fine RK4 to powered descent, then the kinematic descent ---------------
+    bar.advance(0, "synth: truth trajectory")
+    n_dyn = int(round((t_pd - t_start) / h))
+    Y, F = dyn.integrate(y0, t_start, h, n_dyn, *model.args(), True)
+    t_nodes_dyn = t_start + h * np.arange(n_dyn + 1)
+    d_pd = dyn.evaluate(t_pd, Y[-1, :3], Y[-1, 3:], *model.args())
+    per = int(round(IMU_DT / h))
+    n_imu = int(round((t_td - t_start) / IMU_DT)) + 1
+    n_nodes = (n_imu - 1) * per + per // 2 + 1
+    t_nodes = t_start + h * np.arange(n_nodes)
+    t_late = t_nodes[n_dyn + 1:]
+    r_l, v_l, a_l = dyn.powered_descent(t_late, t_pd, Y[-1, :3], Y[-1, 3:], d_pd[dyn.D_ACC:dyn.D_ACC + 3],
+                                        t_cr, t_td, site_F, s.descent_rate_m_s)
+    g_l = np.array([gravity_j2(r) for r in r_l])
+    R = np.vstack([Y[:, :3], r_l])
+    Vv = np.vstack([Y[:, 3:], v_l])
+    Fm = np.vstack([F, a_l - g_l])
+    del Y, F
+    bar.advance(15, "synth: attitude and rates")
+    Q = att_many(t_nodes, R, Vv, model.gp)
+    A = quat_dcms(Q)
+    f_v = np.einsum("nij,nj->ni", A, Fm)
+    w_v = body_rates(Q, h)
+    idx = per * np.arange(n_imu)
+    imu_t = t_start + IMU_DT * np.arange(n_imu)
+    f_avg = _simpson_average(f_v, idx, per)
+    w_avg = _simpson_average(w_v, idx, per)
+    # --- truth at the IMU times -------------------------------------------------------
+    r_t, v_t, q_t = R[idx], Vv[idx], Q[idx]
+    diag = dyn.evaluate_many(imu_t, np.hstack([r_t, v_t]), *model.args())
+    truth = _truth_group(imu_t, r_t, v_t, q_t, diag, f_v[idx], x0, t_nodes_dyn[-1])
+    return _Trajectory(imu_t=imu_t, truth=truth, f_avg=f_avg, w_avg=w_avg, gp=model.gp.copy(), miss_bs=miss_bs)
+
+
 def generate(settings: SynthSettings = SynthSettings(), *, progress: bool | None = None, msl: MslData | None = None):
     """The synthetic flight as a schema DataTree (truth in the ``truth`` group)."""
+    return generate_family([settings], progress=progress, msl=msl)[0]
+
+
+def generate_family(settings_list, *, progress: bool | None = None, msl: MslData | None = None) -> list:
+    """:func:`generate` for several settings, flying each distinct truth trajectory once
+    (settings that differ only in sensor fields, ``SENSOR_FIELDS``, share it). Each flight is
+    bit for bit the one ``generate`` returns for its settings alone."""
+    msl = msl or load_msl()
+    flown: dict = {}
+    out = []
+    for s in settings_list:
+        key = s.trajectory_settings()
+        if key not in flown:
+            bar = Progress(100.0, "synth: truth initial state", enabled=progress)
+            with bar:
+                flown[key] = _trajectory(s, msl, bar)
+                bar.advance(10, "synth: sensors")
+                tree = _with_sensors(s, msl, flown[key])
+                bar.done = 100.0
+        else:
+            tree = _with_sensors(s, msl, flown[key])
+        out.append(tree)
+    return out
+
+
+def _with_sensors(s: SynthSettings, msl: MslData, traj: _Trajectory):
+    """The flight of settings ``s`` on the truth trajectory ``traj``: IMU, MEADS, site, P0."""
     from instar_dask.flight import new_flight
 
-    s = settings
-    msl = msl or load_msl()
     st, ev = msl.initial_state, msl.timeline
-    bar = Progress(100.0, "synth: truth initial state", enabled=progress)
-    with bar:
-        # --- truth initial state ----------------------------------------------------------
-        x0 = st.value.copy()
-        if s.disperse_initial_state:
-            w, V = np.linalg.eigh(st.covariance)
-            x0 = x0 + V @ (np.sqrt(np.clip(w, 0, None)) * _rng(s.seed, "initial_state").standard_normal(9))
-        q_init = euler321_to_quat(*x0[6:9])
-        model = truth_model(msl, s, q_init)
-        h = s.truth_step_s
-        t_start, t_bs = st.epoch_s, ev["backshell_separation"]
-        t_pd, t_cr, t_td = ev["powered_descent"], ev["skycrane_start"], ev["touchdown"]
-        site = msl.landing_site.measured_imu
-        site_F = areocentric_to_cartesian(site.latitude_rad, site.east_longitude_rad, site.radius_m)
-        y0 = np.concatenate([x0[:3], x0[3:6]])
-        # --- shooting on the bank profile (coarse step) -----------------------------------
-        bar.advance(2, "synth: shooting bank profile")
-        h_s = 10 * h
-        t_cache = 400.0  # far above the atmosphere: the shooting parameters act later
-        Yg, _ = dyn.integrate(y0, t_start, h_s, int(round((t_cache - t_start) / h_s)), *model.args(), False)
-        miss_bs = float("nan")
-        if s.shoot:
-            x, miss_bs = _shoot(model, Yg[-1], t_cache, t_bs, site_F, h_s, s.backshell_height_m, bar)
-            model.gp[att.G_SIG_RC], model.gp[att.G_SIG_HA], model.gp[att.G_SIG_PRE] = x
-        # powered-descent heading: keep the azimuth of +x_DS at backshell separation (small slew)
-        Yb, _ = dyn.integrate(Yg[-1], t_cache, h_s, int(round((t_bs - t_cache) / h_s)), *model.args(), False)
-        model.gp[att.G_NADIR_AZ] = att.azimuth_of(att.guidance_dcm(t_bs, Yb[-1, :3], Yb[-1, 3:], model.gp), Yb[-1, :3])
-        bar.done = 60.0
-        # --- truth: fine RK4 to powered descent, then the kinematic descent ---------------
-        bar.advance(0, "synth: truth trajectory")
-        n_dyn = int(round((t_pd - t_start) / h))
-        Y, F = dyn.integrate(y0, t_start, h, n_dyn, *model.args(), True)
-        t_nodes_dyn = t_start + h * np.arange(n_dyn + 1)
-        d_pd = dyn.evaluate(t_pd, Y[-1, :3], Y[-1, 3:], *model.args())
-        per = int(round(IMU_DT / h))
-        n_imu = int(round((t_td - t_start) / IMU_DT)) + 1
-        n_nodes = (n_imu - 1) * per + per // 2 + 1
-        t_nodes = t_start + h * np.arange(n_nodes)
-        t_late = t_nodes[n_dyn + 1:]
-        r_l, v_l, a_l = dyn.powered_descent(t_late, t_pd, Y[-1, :3], Y[-1, 3:], d_pd[dyn.D_ACC:dyn.D_ACC + 3],
-                                            t_cr, t_td, site_F, s.descent_rate_m_s)
-        g_l = np.array([gravity_j2(r) for r in r_l])
-        R = np.vstack([Y[:, :3], r_l])
-        Vv = np.vstack([Y[:, 3:], v_l])
-        Fm = np.vstack([F, a_l - g_l])
-        del Y, F
-        bar.advance(15, "synth: attitude and rates")
-        Q = att_many(t_nodes, R, Vv, model.gp)
-        A = quat_dcms(Q)
-        f_v = np.einsum("nij,nj->ni", A, Fm)
-        w_v = body_rates(Q, h)
-        idx = per * np.arange(n_imu)
-        imu_t = t_start + IMU_DT * np.arange(n_imu)
-        f_avg = _simpson_average(f_v, idx, per)
-        w_avg = _simpson_average(w_v, idx, per)
-        bar.advance(10, "synth: sensors")
-        # --- truth at the IMU times -----------------------------------------------------
-        r_t, v_t, q_t = R[idx], Vv[idx], Q[idx]
-        diag = dyn.evaluate_many(imu_t, np.hstack([r_t, v_t]), *model.args())
-        truth = _truth_group(imu_t, r_t, v_t, q_t, diag, f_v[idx], x0, t_nodes_dyn[-1])
-        # --- IMU sensor -----------------------------------------------------------------
-        imu_err = np.zeros(15)
-        if s.imu_errors:
-            imu_err = msl.imu_errors.sigma * _rng(s.seed, "imu_errors").standard_normal(15)
-        ie = msl.imu_errors
-        a_meas = corrupt(f_avg, imu_err[0:3], imu_err[3:6], imu_err[12:15])
-        w_meas = corrupt(w_avg, imu_err[6:9], imu_err[9:12], imu_err[12:15])
-        a_meas = integrating_sensor(
-            a_meas, IMU_DT, _rng(s.seed, "accel_noise"),
-            readout_sigma=ie.accel_noise_sigma_m_s2 * IMU_DT / math.sqrt(2) if s.imu_readout_noise else 0.0,
-            random_walk_sigma=s.velocity_random_walk_m_s_sqrt_h / 60.0 if s.imu_random_walk else 0.0,
-            quantum=ie.accel_quantum_m_s if s.quantisation else 0.0)
-        w_meas = integrating_sensor(
-            w_meas, IMU_DT, _rng(s.seed, "gyro_noise"),
-            readout_sigma=ie.gyro_noise_sigma_rad_s * IMU_DT / math.sqrt(2) if s.imu_readout_noise else 0.0,
-            random_walk_sigma=s.angle_random_walk_deg_sqrt_h * DEG / 60.0 if s.imu_random_walk else 0.0,
-            quantum=ie.gyro_quantum_rad if s.quantisation else 0.0)
-        truth["imu_errors"] = imu_err
-        # --- MEADS ----------------------------------------------------------------------
-        meads = _meads(s, msl, imu_t, truth)
-        truth["transducer_errors"] = meads.pop("transducer_errors")
-        truth["port_cp"] = meads.pop("port_cp")
-        # --- landing site, P0 -----------------------------------------------------------
-        r_td_F = m_to_mcmf(r_t[-1], imu_t[-1])
-        meas_F = r_td_F + (s.landing_error_sigma_m * _rng(s.seed, "landing_site").standard_normal(3)
-                           if s.landing_site_error else 0.0)
-        lat, lon, rad = cartesian_to_areocentric(meas_F)
-        p_true0 = float(np.interp(s.p0_time_s, imu_t, truth["pressure"]))
-        p0 = p_true0 * (1.0 + msl.aero.p0_rel_1sigma * _rng(s.seed, "p0").standard_normal()) if s.p0_error else p_true0
-        bar.advance(10, "synth: assembling")
-        tree = new_flight(
-            dict(
-                imu_time=imu_t, specific_force=a_meas, body_rate=w_meas,
-                imu_to_vehicle=np.eye(3), vehicle_to_body=np.array(att.C_B_DS), cm_lever_arm=np.zeros(3),
-                **meads,
-                apriori_epoch=np.float64(st.epoch_s), apriori_position=st.position_M,
-                apriori_velocity=st.velocity_M, apriori_euler321=st.euler_321,
-                apriori_covariance=st.covariance,
-                mass_time=msl.vehicle.mass_time_s, mass=msl.vehicle.mass_kg,
-                mass_sigma=np.float64(msl.vehicle.mass_sigma_kg),
-                reference_area=np.float64(msl.vehicle.reference_area_m2),
-                landing_latitude=np.float64(lat), landing_longitude=np.float64(lon),
-                landing_radius=np.float64(rad), landing_uncertainty=np.float64(msl.landing_site.uncertainty_m),
-                event_time=np.array(list(ev.values())),
-                p0=np.float64(p0), p0_time=np.float64(s.p0_time_s), p0_sigma_rel=np.float64(msl.aero.p0_rel_1sigma),
-            ),
-            coords={"event": list(ev.keys())},
-            attrs={
-                "title": f"instar_dask synthetic MSL-like flight (seed {s.seed})",
-                "source": f"instar_dask {__version__} synth generator",
-                "imu_frame": "DS", "vehicle_frame": "DS",
-                "synthetic": 1,
-                "synth_settings": s.to_json(),
-                "synth_seed": s.seed,
-                "synth_bank_range_control_deg": float(model.gp[att.G_SIG_RC] / DEG),
-                "synth_bank_heading_alignment_deg": float(model.gp[att.G_SIG_HA] / DEG),
-                "synth_bank_pre_guidance_deg": float(model.gp[att.G_SIG_PRE] / DEG),
-                "synth_shooting_miss_at_backshell_sep_m": miss_bs,
-                "comment": "Synthetic: MEADS port layout and aerodynamics are not MSL's (spec/synthetic_flight.md).",
-            },
-            truth=truth,
-            truth_attrs={"description": "hidden truth; never read by reconstruction code"},
-        )
-        bar.done = 100.0
+    imu_t = traj.imu_t
+    truth = dict(traj.truth)
+    r_t = truth["position"]
+    gp = traj.gp
+    # --- IMU sensor -----------------------------------------------------------------------
+    imu_err = np.zeros(15)
+    if s.imu_errors:
+        imu_err = msl.imu_errors.sigma * _rng(s.seed, "imu_errors").standard_normal(15)
+    ie = msl.imu_errors
+    a_meas = corrupt(traj.f_avg, imu_err[0:3], imu_err[3:6], imu_err[12:15])
+    w_meas = corrupt(traj.w_avg, imu_err[6:9], imu_err[9:12], imu_err[12:15])
+    a_meas = integrating_sensor(
+        a_meas, IMU_DT, _rng(s.seed, "accel_noise"),
+        readout_sigma=ie.accel_noise_sigma_m_s2 * IMU_DT / math.sqrt(2) if s.imu_readout_noise else 0.0,
+        random_walk_sigma=s.velocity_random_walk_m_s_sqrt_h / 60.0 if s.imu_random_walk else 0.0,
+        quantum=ie.accel_quantum_m_s if s.quantisation else 0.0)
+    w_meas = integrating_sensor(
+        w_meas, IMU_DT, _rng(s.seed, "gyro_noise"),
+        readout_sigma=ie.gyro_noise_sigma_rad_s * IMU_DT / math.sqrt(2) if s.imu_readout_noise else 0.0,
+        random_walk_sigma=s.angle_random_walk_deg_sqrt_h * DEG / 60.0 if s.imu_random_walk else 0.0,
+        quantum=ie.gyro_quantum_rad if s.quantisation else 0.0)
+    truth["imu_errors"] = imu_err
+    # --- MEADS ----------------------------------------------------------------------
+    meads = _meads(s, msl, imu_t, truth)
+    truth["transducer_errors"] = meads.pop("transducer_errors")
+    truth["port_cp"] = meads.pop("port_cp")
+    # --- landing site, P0 -----------------------------------------------------------
+    r_td_F = m_to_mcmf(r_t[-1], imu_t[-1])
+    meas_F = r_td_F + (s.landing_error_sigma_m * _rng(s.seed, "landing_site").standard_normal(3)
+                       if s.landing_site_error else 0.0)
+    lat, lon, rad = cartesian_to_areocentric(meas_F)
+    p_true0 = float(np.interp(s.p0_time_s, imu_t, truth["pressure"]))
+    p0 = p_true0 * (1.0 + msl.aero.p0_rel_1sigma * _rng(s.seed, "p0").standard_normal()) if s.p0_error else p_true0
+    tree = new_flight(
+        dict(
+            imu_time=imu_t, specific_force=a_meas, body_rate=w_meas,
+            imu_to_vehicle=np.eye(3), vehicle_to_body=np.array(att.C_B_DS), cm_lever_arm=np.zeros(3),
+            **meads,
+            apriori_epoch=np.float64(st.epoch_s), apriori_position=st.position_M,
+            apriori_velocity=st.velocity_M, apriori_euler321=st.euler_321,
+            apriori_covariance=st.covariance,
+            mass_time=msl.vehicle.mass_time_s, mass=msl.vehicle.mass_kg,
+            mass_sigma=np.float64(msl.vehicle.mass_sigma_kg),
+            reference_area=np.float64(msl.vehicle.reference_area_m2),
+            landing_latitude=np.float64(lat), landing_longitude=np.float64(lon),
+            landing_radius=np.float64(rad), landing_uncertainty=np.float64(msl.landing_site.uncertainty_m),
+            event_time=np.array(list(ev.values())),
+            p0=np.float64(p0), p0_time=np.float64(s.p0_time_s), p0_sigma_rel=np.float64(msl.aero.p0_rel_1sigma),
+        ),
+        coords={"event": list(ev.keys())},
+        attrs={
+            "title": f"instar_dask synthetic MSL-like flight (seed {s.seed})",
+            "source": f"instar_dask {__version__} synth generator",
+            "imu_frame": "DS", "vehicle_frame": "DS",
+            "synthetic": 1,
+            "synth_settings": s.to_json(),
+            "synth_seed": s.seed,
+            "synth_bank_range_control_deg": float(gp[att.G_SIG_RC] / DEG),
+            "synth_bank_heading_alignment_deg": float(gp[att.G_SIG_HA] / DEG),
+            "synth_bank_pre_guidance_deg": float(gp[att.G_SIG_PRE] / DEG),
+            "synth_shooting_miss_at_backshell_sep_m": traj.miss_bs,
+            "comment": "Synthetic: MEADS port layout and aerodynamics are not MSL's (spec/synthetic_flight.md).",
+        },
+        truth=truth,
+        truth_attrs={"description": "hidden truth; never read by reconstruction code"},
+    )
     return tree
 
 
