@@ -1,3 +1,4 @@
+import dataclasses
 import math
 
 import numpy as np
@@ -66,13 +67,15 @@ DEG = math.pi / 180
 
 def _family():
     """The session's synthetic flights: seed 1 with every error source, with perfect sensors,
-    and with sensor noise only. One truth trajectory: they differ only in their sensors."""
+    and with sensor noise only. One truth trajectory: they differ only in their sensors. Its
+    truth step is half the IMU step (the product's flights use a sixth): 3x faster to build
+    (~100 s for the three on two cores), and every tolerance of the suite holds on it."""
     from instar_dask.synth.generator import SynthSettings
 
-    s = SynthSettings(seed=1)
+    s = SynthSettings(seed=1, truth_step_s=0.0025)
     return {"seed1": s, "seed1_perfect": s.perfect(),
-            "seed1_noise_only": SynthSettings(seed=1, imu_errors=False, meads_errors=False,
-                                              landing_site_error=False, p0_error=False)}
+            "seed1_noise_only": dataclasses.replace(s, imu_errors=False, meads_errors=False,
+                                                    landing_site_error=False, p0_error=False)}
 
 
 @pytest.fixture(scope="session")

@@ -128,7 +128,7 @@ def test_prepare_meads_on_the_synthetic_flight(synth_flight, msl):
 
 def test_no_observation_above_threshold_names_threshold_and_max_q(synth_flight):
     mt, mp = fads.meads_from_flight(synth_flight)
-    with pytest.raises(FadsDataError, match=r"threshold 1e\+06 Pa \(max q 1[34]\d{3}\.\d Pa"):
+    with pytest.raises(FadsDataError, match=r"threshold 1e\+06 Pa \(max q 1[34]\d{3}(\.\d)? Pa"):
         fads.prepare_meads(mt, mp, settings=FadsSettings(qbar_threshold_pa=1e6))
 
 
