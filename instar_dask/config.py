@@ -124,6 +124,7 @@ class FadsConfig:
     sigma_p_pa: float = 3.0
     sigma_p_rel: float = 0.0
     outer_mode: str = "dissertation"  # (4.40) as printed, or "joint"
+    anderson_depth: int = 4  # Anderson acceleration of the (4.40) iteration (0: as printed) [choice]
     max_outer: int = 50
     allow_missing_ports: bool = False  # run on the other ports when one is all-NaN
     # per-case redraw of the pressure noise (sigma = the estimator's, through the same running
@@ -171,7 +172,7 @@ CHOICES = {
 }
 POSITIVE = {"fads.block_size", "fads.sigma_p_pa", "iterations.first_cases", "iterations.cases", "iterations.max_iterations", "iterations.block_size",
             "navigation.output_cadence_s", "atmosphere.mach_tolerance", "atmosphere.max_iterations"}
-NON_NEGATIVE = {"fads.qbar_threshold_pa", "fads.sigma_p_rel", "fads.max_outer", "navigation.coast_step_s", "downselect.radius_m", "dispersions.imu_sigma_scale", "seed",
+NON_NEGATIVE = {"fads.qbar_threshold_pa", "fads.sigma_p_rel", "fads.max_outer", "fads.anderson_depth", "navigation.coast_step_s", "downselect.radius_m", "dispersions.imu_sigma_scale", "seed",
                 "dispersions.ca_L", "dispersions.cp_rel_3sigma", "dispersions.cp_common_rel_3sigma"}
 
 

@@ -54,7 +54,7 @@ def settings_from_config(fc, disp=None):
                                   "cp_common_rel_3sigma": disp.cp_common_rel_3sigma}
     return FadsSettings(mach_mode=fc.mach_mode, noise_mode=fc.noise_mode, qbar_threshold_pa=fc.qbar_threshold_pa,
                         sigma_p_pa=fc.sigma_p_pa, sigma_p_rel=fc.sigma_p_rel, outer_mode=fc.outer_mode,
-                        max_outer=fc.max_outer, allow_missing_ports=fc.allow_missing_ports, **cp)
+                        max_outer=fc.max_outer, anderson_depth=fc.anderson_depth, allow_missing_ports=fc.allow_missing_ports, **cp)
 
 
 def noisy_pressures(obs_pressure: np.ndarray, obs_sigma: np.ndarray, seed: int, k: int, cases: np.ndarray,

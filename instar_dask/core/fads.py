@@ -34,7 +34,11 @@ and v = sum_k B_k^T W dy_k are accumulated time by time (never a dense 7n x 21 B
 
     dz = (H + Gz^-1)^-1 (v + Gz^-1 (m_z - z)),   Gz_hat = (H + Gz^-1)^-1
 
-and the passes alternate until all |dz| < tol_z (``OUTER_DISSERTATION``). ``OUTER_SCHUR``
+and the passes alternate until all |dz| < tol_z (``OUTER_DISSERTATION``). This alternation is
+block coordinate descent and contracts slowly along the directions where x and z trade off
+(per-port scale factors against q); with ``anderson`` = m > 0 [choice] each step is
+Anderson-accelerated over the last m (z, dz) pairs (:func:`_anderson`), the stop rule unchanged,
+so it ends at a point where the plain step is below tol_z, in fewer passes. ``OUTER_SCHUR``
 [choice, not the dissertation's] replaces H by its Schur complement H - Sc,
 Sc = sum_k C_k^T N_k^-1 C_k (C_k = A_k^T W B_k, N_k the local normal matrix), and v by
 v - sum_k C_k^T N_k^-1 u_k: the Gauss-Newton step of the joint (x_1..n, z) problem, damped by
@@ -93,17 +97,20 @@ CONSIDER_CONDITIONAL = 1
 
 # cfg layout
 (CFG_GAMMA, CFG_MAX_INNER, CFG_MAX_OUTER, CFG_MACH_MODE, CFG_OUTER_MODE, CFG_APRIORI_MODE,
- CFG_CONSIDER) = range(7)
-N_CFG = 7
+ CFG_CONSIDER, CFG_ANDERSON) = range(8)
+N_CFG = 8
 
 PIVOT_MIN = 1e-14  # smallest Cholesky pivot of a unit-diagonal (Jacobi-scaled) matrix
+ANDERSON_PIVOT_MIN = 1e-10  # the same for the Anderson Gram matrix (drop near-dependent columns)
+ANDERSON_RESTART = 2.0  # restart the history when the scaled residual grows by this factor
 MAX_HALVINGS = 30  # step halvings of one inner iteration
 
 
 def fads_config(gamma, *, max_inner=20, max_outer=50, mach_mode=MACH_FROM_PRESSURE,
                 outer_mode=OUTER_DISSERTATION, apriori_mode=APRIORI_GIVEN,
-                consider=CONSIDER_MARGINAL):
-    """The (N_CFG,) settings vector of :func:`fads_solve`."""
+                consider=CONSIDER_MARGINAL, anderson=0):
+    """The (N_CFG,) settings vector of :func:`fads_solve` (``anderson``: history depth of
+    the outer loop's Anderson acceleration, 0 = none; ``OUTER_DISSERTATION`` only)."""
     if not 1.0 < gamma < 2.0:
         raise ValueError(f"gamma must be in (1, 2), got {gamma}")
     if int(max_inner) < 1 or int(max_outer) < 0:
@@ -116,6 +123,8 @@ def fads_config(gamma, *, max_inner=20, max_outer=50, mach_mode=MACH_FROM_PRESSU
         raise ValueError(f"apriori_mode must be {APRIORI_GIVEN} or {APRIORI_PREVIOUS}, got {apriori_mode}")
     if consider not in (CONSIDER_MARGINAL, CONSIDER_CONDITIONAL):
         raise ValueError(f"consider must be {CONSIDER_MARGINAL} or {CONSIDER_CONDITIONAL}, got {consider}")
+    if not 0 <= int(anderson) <= 10:
+        raise ValueError(f"anderson must be in [0, 10], got {anderson}")
     cfg = np.empty(N_CFG)
     cfg[CFG_GAMMA] = gamma
     cfg[CFG_MAX_INNER] = int(max_inner)
@@ -124,6 +133,7 @@ def fads_config(gamma, *, max_inner=20, max_outer=50, mach_mode=MACH_FROM_PRESSU
     cfg[CFG_OUTER_MODE] = outer_mode
     cfg[CFG_APRIORI_MODE] = apriori_mode
     cfg[CFG_CONSIDER] = consider
+    cfg[CFG_ANDERSON] = int(anderson)
     return cfg
 
 
@@ -239,11 +249,11 @@ def fads_pressures(mach_axis, alpha_axis, beta_axis, cp, x, mach_in, z, cfg, out
 
 
 @njit
-def chol_factor(a, n, low, d):
+def chol_factor(a, n, low, d, pivot_min=PIVOT_MIN):
     """Cholesky of the Jacobi-scaled SPD a[:n, :n]: D a D = L L^T, d = 1/sqrt(diag a).
 
     Writes the lower triangle of ``low`` and ``d``; returns False if a is not (numerically)
-    positive definite (a pivot of D a D below PIVOT_MIN, or a non-finite entry).
+    positive definite (a pivot of D a D below ``pivot_min``, or a non-finite entry).
     """
     for i in range(n):
         if not (a[i, i] > 0.0 and a[i, i] < math.inf):
@@ -253,7 +263,7 @@ def chol_factor(a, n, low, d):
         s = a[j, j] * d[j] * d[j]
         for k in range(j):
             s -= low[j, k] * low[j, k]
-        if not s > PIVOT_MIN:
+        if not s > pivot_min:
             return False
         ljj = math.sqrt(s)
         low[j, j] = ljj
@@ -656,6 +666,55 @@ def _copy_acc(src, dst):
 
 
 @njit
+def _scaled_max(f, scale):
+    m = 0.0
+    for a in range(f.shape[0]):
+        m = max(m, abs(f[a]) / scale[a])
+    return m
+
+
+@njit
+def _anderson(hz, hf, n_hist, head, f, scale, gram, low, dd, rhs, gam):
+    """Anderson-accelerated outer step, in place of ``f`` (Walker & Ni 2011, type II, mixing 1).
+
+    The outer loop (4.40) is a fixed-point iteration z <- z + f(z) with f the step of (4.40).
+    With the last ``n_hist`` differences of z (hz) and of f (hf) (ring buffers (depth, ng),
+    newest at head - 1), gamma minimises |S (f - dF gamma)| (S = diag(1/scale)) and the step
+    becomes f - (dZ + dF) gamma. Near-dependent (oldest first) columns are dropped until the
+    Gram matrix factors with ``ANDERSON_PIVOT_MIN``. A fixed point of the accelerated
+    iteration is one of (4.40): the loop still stops on the plain step's size.
+    """
+    depth = hz.shape[0]
+    ng = f.shape[0]
+    nh = n_hist
+    while nh > 0:
+        for c in range(nh):
+            bc = (head - 1 - c) % depth
+            s = 0.0
+            for a in range(ng):
+                s += hf[bc, a] * f[a] / (scale[a] * scale[a])
+            rhs[c] = s
+            for c2 in range(c + 1):
+                b2 = (head - 1 - c2) % depth
+                s = 0.0
+                for a in range(ng):
+                    s += hf[bc, a] * hf[b2, a] / (scale[a] * scale[a])
+                gram[c, c2] = s
+                gram[c2, c] = s
+        if chol_factor(gram, nh, low, dd, ANDERSON_PIVOT_MIN):
+            break
+        nh -= 1
+    if nh == 0:
+        return 0
+    chol_solve(low, dd, nh, rhs, gam)
+    for c in range(nh):
+        bc = (head - 1 - c) % depth
+        for a in range(ng):
+            f[a] -= gam[c] * (hz[bc, a] + hf[bc, a])
+    return nh
+
+
+@njit
 def fads_solve(mach_axis, alpha_axis, beta_axis, cp, y, sigma, m, sig_m, tol_x, mach_in, x_start,
                z0, m_z, sig_z, tol_z, cfg, x_out, mach_out, pc_out, pn_out, z_out, gz_out,
                gz_cond_out, resid_out, status_out, iters_out):
@@ -695,6 +754,19 @@ def fads_solve(mach_axis, alpha_axis, beta_axis, cp, y, sigma, m, sig_m, tol_x, 
     z = z0.copy()
     max_outer = int(cfg[CFG_MAX_OUTER])
     schur = cfg[CFG_OUTER_MODE] == OUTER_SCHUR
+    depth = 0 if schur else int(cfg[CFG_ANDERSON])
+    hz = np.empty((max(depth, 1), ng))
+    hf = np.empty((max(depth, 1), ng))
+    z_prev = np.empty(ng)
+    f_prev = np.empty(ng)
+    f_prev_norm = 0.0
+    gram = np.empty((max(depth, 1), max(depth, 1)))
+    low_a = np.empty_like(gram)
+    dd_a = np.empty(max(depth, 1))
+    rhs_a = np.empty(max(depth, 1))
+    gam = np.empty(max(depth, 1))
+    n_hist = 0
+    head = 0
     case_status = STATUS_OK
     n_outer = 0
     first = True
@@ -722,6 +794,21 @@ def fads_solve(mach_axis, alpha_axis, beta_axis, cp, y, sigma, m, sig_m, tol_x, 
             if schur and lam > 0.0 and not _step(acc, schur, lam, low, dd, scratch, rhs, dz):
                 case_status |= SINGULAR
                 break
+            if depth > 0:
+                f_norm = _scaled_max(dz, tol_z)
+                if n_outer > 0:
+                    if f_norm > ANDERSON_RESTART * f_prev_norm:
+                        n_hist = 0
+                    else:
+                        for a in range(ng):
+                            hz[head, a] = z[a] - z_prev[a]
+                            hf[head, a] = dz[a] - f_prev[a]
+                        head = (head + 1) % depth
+                        n_hist = min(n_hist + 1, depth)
+                z_prev[:] = z
+                f_prev[:] = dz
+                f_prev_norm = f_norm
+                _anderson(hz, hf, n_hist, head, dz, tol_z, gram, low_a, dd_a, rhs_a, gam)
             for a in range(ng):
                 z_try[a] = z[a] + dz[a]
             _copy_acc(acc, keep)

@@ -205,6 +205,26 @@ def test_consider_and_global_covariances_equal_the_dense_joint_inverse(tables, o
     np.testing.assert_allclose(res.residuals, y - model, atol=1e-9)
 
 
+def test_anderson_acceleration_reaches_the_point_the_dissertation_iteration_crawls_to(tables):
+    # fixed a-priori: the outer iteration (4.40) is block coordinate descent on one joint cost,
+    # its cost falls pass by pass towards a stationary point it approaches very slowly
+    n = 60
+    alpha, beta, q, p, mach = flight_like(n, seed=3)
+    rng = np.random.default_rng(5)
+    y = newtonian_pressures(tables, alpha, beta, q, p, mach) + 3.0 * rng.standard_normal((n, 7))
+    x0 = np.array([alpha[0], beta[0], q[0], p[0]])
+    base = FadsSettings()
+    s = FadsSettings(apriori_mode="fixed", max_outer=150, noise_mode="apriori",
+                     global_tolerance=tuple(1e-3 * np.array(base.global_tolerance)))
+    t = np.arange(n, dtype=float)
+    plain = estimate(t, y, tables, x0, p, settings=s.replace(anderson_depth=0), qbar_apriori=q)
+    one = estimate(t, y, tables, x0, p, settings=s.replace(anderson_depth=0, max_outer=1), qbar_apriori=q)
+    aa = estimate(t, y, tables, x0, p, settings=s.replace(anderson_depth=4), qbar_apriori=q)
+    assert plain.case_status & cf.OUTER_NOT_CONVERGED and plain.n_outer == 150
+    assert aa.case_status == 0 and aa.n_outer < 100  # the plain step is below 1e-3 x tol there
+    assert aa.cost < plain.cost < one.cost
+
+
 # --- inner loop against scipy ----------------------------------------------------------------
 
 
