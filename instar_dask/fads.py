@@ -20,7 +20,11 @@ Design notes (measured on the synthetic MSL-like flight, seed 1; see tests/test_
 * Outer loop **[choice]**. ``outer_mode="dissertation"`` (default) is (4.40)-(4.41) as
   printed: z given x, alternated with the inner loop. Along that valley its steps vanish, so
   it settles after one or two passes close to the a-priori z (stable and fast, but z is
-  mostly not estimated). ``outer_mode="joint"`` takes Gauss-Newton steps of the joint
+  mostly not estimated). With measurement noise and dispersed Cp tables (the MSL Monte Carlo
+  cases) it creeps along the valley instead: the step shrinks by only ~0.85 a pass, the stop
+  rule is met after ~16 passes, 0.3-2 sigma_z short of where the iteration is heading.
+  ``anderson_depth`` (default 4; 0 = as printed) accelerates it with the same stop rule
+  (~10 passes). ``outer_mode="joint"`` takes Gauss-Newton steps of the joint
   (x_1..n, z) problem through the reduced normal equations (Schur complement of the local
   blocks) with Levenberg-Marquardt damping: it does estimate z, and is the better choice with
   a realistic transducer a-priori (e.g. ``global_sigma=(10, 0.005, 1e-7)``); with Table 4.6's
