@@ -113,8 +113,8 @@ class FadsSettings:
     max_outer: int = 50  # 0: hold the global parameters at their a-priori (consider analysis)
     outer_mode: str = "dissertation"  # (4.40) as printed, or "joint" (reduced normal eqs + LM)
     # Anderson acceleration of the (4.40) iteration [choice]: history depth, 0 = as printed. The
-    # stop rule is unchanged (the plain step below tol_z); on the MSL cases it stops after 11
-    # outer passes where the plain iteration needs 16, equally far from its fixed point
+    # stop rule is unchanged (the plain step below tol_z); on 989 MSL cases it stops after 9.9
+    # outer passes on average where the plain iteration needs 16.1
     anderson_depth: int = 4
     consider: str = "marginal"  # Gamma_z in (4.39): "marginal" (Schur) or "conditional" (4.41)
     apriori_mode: str = "previous"  # "previous" or "fixed"

@@ -247,16 +247,23 @@ def run_variant_block(spec: BlockSpec, params: np.ndarray, grid: np.ndarray,
     atmosphere quantities on the altitude ``grid`` {q: (n, k)} (uncertainty attribution:
     the same cases with some dispersed inputs held at their nominal values)."""
     from instar_dask.bands import AltitudeResampler
-    from instar_dask.reconstruct import LANES, reconstruct_block
 
-    prep, steps, atm = worker_context(spec.inputs)
-    params = np.atleast_2d(np.asarray(params, float))
-    atm_par = atmosphere_params(spec.extras, spec.atm_base, params[:, 24:])
-    res = reconstruct_block(prep, params[:, :9], params[:, 9:24], coefficients=spec.coefficients,
-                            output_steps=steps, atmosphere=atm, atm_params=atm_par,
-                            kernel="reference" if params.shape[0] <= LANES // 2 else "batched")
+    _, steps, _ = worker_context(spec.inputs)
+    res = _integrate_rows(spec, params, steps)
     to_alt = AltitudeResampler(res.quantity("altitude"), grid)
     return {q: to_alt(res.quantity(q)) for q in quantities}
+
+
+def _integrate_rows(spec: BlockSpec, params: np.ndarray, output_steps: np.ndarray):
+    """Integrate given parameter rows (n, p) with the atmosphere, output at ``output_steps``."""
+    from instar_dask.reconstruct import LANES, reconstruct_block
+
+    prep, _, atm = worker_context(spec.inputs)
+    params = np.atleast_2d(np.asarray(params, float))
+    atm_par = atmosphere_params(spec.extras, spec.atm_base, params[:, 24:])
+    return reconstruct_block(prep, params[:, :9], params[:, 9:24], coefficients=spec.coefficients,
+                             output_steps=output_steps, atmosphere=atm, atm_params=atm_par,
+                             kernel="reference" if params.shape[0] <= LANES // 2 else "batched")
 
 
 def quantities_at_times(spec: BlockSpec, params: np.ndarray, times: np.ndarray, quantities) -> dict:
@@ -265,16 +272,9 @@ def quantities_at_times(spec: BlockSpec, params: np.ndarray, times: np.ndarray, 
     steps around each time. For another instrument's time tags (MEADS at 8 Hz): the stored
     profiles' cadence would alias the vehicle's attitude oscillation (1.1 Hz on the synthetic
     flight) into a slow false wiggle."""
-    from instar_dask.reconstruct import LANES, reconstruct_block
-
-    prep, _, atm = worker_context(spec.inputs)
+    prep, _, _ = worker_context(spec.inputs)
     t = np.asarray(times, float)
     g = prep.time[prep.first_step:prep.last_step + 1]
     i = np.clip(np.searchsorted(g, t, side="right") - 1, 0, g.size - 2)
-    steps = np.unique(np.concatenate([i, i + 1])) + prep.first_step
-    params = np.atleast_2d(np.asarray(params, float))
-    atm_par = atmosphere_params(spec.extras, spec.atm_base, params[:, 24:])
-    res = reconstruct_block(prep, params[:, :9], params[:, 9:24], coefficients=spec.coefficients,
-                            output_steps=steps, atmosphere=atm, atm_params=atm_par,
-                            kernel="reference" if params.shape[0] <= LANES // 2 else "batched")
+    res = _integrate_rows(spec, params, np.unique(np.concatenate([i, i + 1])) + prep.first_step)
     return {q: np.stack([np.interp(t, res.time, row) for row in res.quantity(q)]) for q in quantities}

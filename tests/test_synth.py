@@ -1,5 +1,6 @@
 """The truth simulator (spec/synthetic_flight.md) against its own acceptance criteria."""
 
+import dataclasses
 import json
 import math
 
@@ -140,6 +141,9 @@ def test_same_seed_is_bit_identical_and_other_seed_differs(synth_flight):
 
 
 def test_trajectory_settings_leave_out_only_the_sensors():
+    from instar_dask.synth.generator import SENSOR_FIELDS
+
+    assert set(SENSOR_FIELDS) <= {f.name for f in dataclasses.fields(SynthSettings)}
     s = SynthSettings(seed=5)
     assert s.perfect().trajectory_settings() == s.trajectory_settings()
     assert SynthSettings(seed=5, meads_noise_pa=9.0).trajectory_settings() == s.trajectory_settings()
