@@ -51,7 +51,7 @@ from instar_dask.constants import (
 )
 from instar_dask.core._jit import njit
 from instar_dask.core.aero import _lerp, locate_from
-from instar_dask.core.fastmath import atan2_upper
+from instar_dask.core.fastmath import atan2_upper, sin_moderate
 
 MU = MARS_GM_M3_S2
 R_EQ = MARS_R_EQ_M
@@ -240,7 +240,7 @@ def atm_step(t, h, rmag, V, alpha_t, a_x, first, P_prev, rho_prev, g_prev, h_pre
     tol = cfg[CFG_TOL]
     max_iter = int(cfg[CFG_MAX_ITER])
     dispersed = eps != 0.0 or amp != 0.0
-    g_t = amp * math.sin(TWO_PI * freq * t + phase) if dispersed else 0.0
+    g_t = amp * sin_moderate(TWO_PI * freq * t + phase) if dispersed else 0.0
     num = -2.0 * m * a_x
     den = V * V * cfg[CFG_AREA]
     M = M_prev

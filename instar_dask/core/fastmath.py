@@ -1,10 +1,12 @@
-"""Inverse tangent for the hot loops, to within a couple of ulp of libm but several times
-cheaper: the C library's ``atan2`` costs ~35 ns a call here, a third of an atmosphere step.
+"""Inverse tangent and sine for the hot loops, to within a couple of ulp of libm but several
+times cheaper: the C library's ``atan2`` costs ~35 ns a call here, a third of an atmosphere
+step, and its ``sin`` ~20 ns; neither can run as vector code.
 
-The approximation is Cephes' ``atan`` (S. L. Moshier, Cephes Math Library 2.8, 2000): a
+The inverse tangent is Cephes' ``atan`` (S. L. Moshier, Cephes Math Library 2.8, 2000): a
 reduction to |x| <= 0.66, a (4, 5) rational function of x^2, and the low half of pi/4 added
-back; documented peak relative error 1.9e-16 on [-10, 10]. tests/core/test_fastmath.py
-checks it against ``math.atan2`` over the whole plane.
+back; documented peak relative error 1.9e-16 on [-10, 10]. The sine is Cephes' ``sin``: a
+three-part reduction by pi/4 and degree-13/14 polynomials for sin and cos, here without
+branches. tests/core/test_fastmath.py checks both against libm.
 """
 
 from __future__ import annotations
@@ -53,3 +55,33 @@ def atan2_upper(y, x):
     if x == 0.0:
         return 0.5 * math.pi if y > 0.0 else (0.0 if y == 0.0 else math.nan)
     return math.nan  # x is NaN
+
+
+# Cephes sin.c: pi/4 in three parts (Cody-Waite), and the sin and cos polynomials on [0, pi/4]
+_DP1, _DP2, _DP3 = 7.85398125648498535156e-1, 3.77489470793079817668e-8, 2.69515142907905952645e-15
+_S0, _S1, _S2, _S3, _S4, _S5 = (1.58962301576546568060e-10, -2.50507477628578072866e-8,
+                                2.75573136213857245213e-6, -1.98412698295895385996e-4,
+                                8.33333333332211858878e-3, -1.66666666666666307295e-1)
+_C0, _C1, _C2, _C3, _C4, _C5 = (-1.13585365213876817300e-11, 2.08757008419747316778e-9,
+                                -2.75573141792967388112e-7, 2.48015872888517045348e-5,
+                                -1.38888888888730564116e-3, 4.16666666666665929218e-2)
+_FOPI = 1.27323954473516268615  # 4 / pi
+
+
+@njit(forceinline=True)
+def sin_moderate(x):
+    """sin(x) for |x| < 1e6 rad (Cephes' ``sin``, without branches so that a loop of it runs
+    as vector code; the dispersed C_A's sin(2 pi f t + phase) in the atmosphere kernels).
+    Outside that range, or for non-finite x, the result is NaN."""
+    ax = abs(x)
+    j = math.floor(ax * _FOPI)
+    j = j + 1.0 if j % 2.0 == 1.0 else j  # the octant pair: y = j pi/4 nearest, j even
+    z = ((ax - j * _DP1) - j * _DP2) - j * _DP3
+    zz = z * z
+    s = z + z * zz * (((((_S0 * zz + _S1) * zz + _S2) * zz + _S3) * zz + _S4) * zz + _S5)
+    c = 1.0 - 0.5 * zz + zz * zz * (((((_C0 * zz + _C1) * zz + _C2) * zz + _C3) * zz + _C4) * zz + _C5)
+    q = j % 8.0  # 0, 2, 4 or 6
+    v = c if (q == 2.0 or q == 6.0) else s
+    neg = (q >= 4.0) != (x < 0.0)
+    v = -v if neg else v
+    return v if ax < 1e6 else math.nan

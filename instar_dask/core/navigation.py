@@ -40,7 +40,9 @@ Two kernels compute the same thing:
   contiguous), time outside, lanes inside, the P-E-C-E step inlined into the lane loop, the
   time loop unrolled x3 so that ring-buffer slots are constants. Both call the same inlined
   scalar step functions and no fastmath is used, so every case of a block equals the
-  one-case kernel bit for bit, whatever the block size or padding.
+  one-case kernel bit for bit, whatever the block size or padding. The atmosphere update runs
+  over the lanes of a group in passes (:func:`_blk_atm`): the Mach iterations of all lanes
+  side by side, each in its C_A table cell, with the same expressions as ``atm_step``.
 
 Outputs at selected nodes (``NAV_QUANTITIES`` then, with an atmosphere window,
 ``ATM_QUANTITIES``; NaN outside the window), the final state, and per-case status counts
@@ -55,16 +57,29 @@ from numba.extending import intrinsic
 
 from instar_dask.constants import MARS_GM_M3_S2, MARS_J2, MARS_OMEGA_RAD_S, MARS_R_EQ_M
 from instar_dask.core._jit import njit
+from instar_dask.core.aero import _lerp, locate_from
 from instar_dask.core.atmosphere import (
     ATM_QUANTITIES,
     ATM_STATUS_NAMES,
     ATM_UNITS,
+    CFG_AREA,
+    CFG_GAMMA,
+    CFG_GAS_CONSTANT,
+    CFG_MAX_ITER,
+    CFG_MOLAR_MASS,
+    CFG_T_GUESS,
+    CFG_TOL,
+    MU,
     N_ATM_PARAMS,
     N_CFG,
+    TWO_PI,
     atm_step,
     flow_angles,
+    mass_at,
+    sigma_ca_slope,
     total_angle,
 )
+from instar_dask.core.fastmath import sin_moderate
 from instar_dask.core.frames import wrap_pi
 from instar_dask.core.imu import N_IMU_COEFS, apply_coefficients, apply_gyro_matrix
 from instar_dask.core.integrator import N_COEFS, correct, predict, scaled_coefficients
@@ -617,45 +632,233 @@ def _blk_rk4(W, b0, b1, src, dst, h, im0, im1, lev, lever_on):
                 W[o + (F_ROW[dst] + j) * V] = r[10 + j]
 
 
+# --- the atmosphere of a group of blocks at one node, in passes over the lanes ----------------
+# Per lane the result is _atm_lane's, bit for bit. Pass 1 evaluates the flow and everything
+# atm_step does before its Mach iteration, with the same expressions (vector code but for the
+# table lookups); pass 2 iterates all lanes side by side in each lane's C_A cell of the previous
+# node, for as long as the iterate stays where atm_step's cell walk would return that same cell
+# and weight (inside it, or clamped beyond an end cell of the table); pass 3 redoes with
+# _atm_lane itself any lane that left its cell or had none, and stores. Lanes side by side hide
+# the latency of the divisions and square roots that one case's iteration chains one after
+# the other.
+XS_M, XS_ND, XS_VGP, XS_P, XS_DISP, XS_C0, XS_C1, XS_XA, XS_XB, XS_DCA = range(10)
+XS_STATE, XS_RHO, XS_CA, XS_V, XS_G, XS_H, XS_AT, XS_J, XS_FY, XS_FX, XS_DISPERSED = range(10, 21)
+XS_LO, XS_HI = 21, 22  # the cell is the table's first / last
+N_XS = 23
+GROUP_LANES = GROUP_BLOCKS * LANES
+ATM_ACTIVE, ATM_CONVERGED, ATM_INVALID, ATM_FALLBACK = 0.0, 1.0, 2.0, 3.0  # XS_STATE values
+
+
+@njit(forceinline=True)
+def _atm_flow(W, X, b0, b1, cur, t, first, im, mb, lev, LEVER, cb, cfg):
+    """Pass 1a (vector code): a_x, h, g, |V|, alpha_T, P, rho C_A (nd), V / sqrt(gamma P),
+    the C_A dispersion factor and the Mach guess, as atm_step computes them."""
+    V = LANES
+    NG = GROUP_LANES
+    gam = cfg[CFG_GAMMA]
+    area = cfg[CFG_AREA]
+    yr = Y_ROW[cur]
+    for b in range(b0, b1):
+        for l in range(V):
+            o = b * (ROWS * V) + l
+            s = (b - b0) * V + l
+            c = _ld24(W, o + C_ROW * V)
+            y = _ld10(W, o + yr * V)
+            ax, ay, az, _, _, _ = _sensed(c, im, lev, LEVER)
+            a_x = cb[0] * ax + cb[1] * ay + cb[2] * az
+            rx, ry, rz = y[0], y[1], y[2]
+            rmag = math.sqrt(rx * rx + ry * ry + rz * rz)
+            h = rmag - R_EQ
+            vrx = y[3] + OMEGA * ry
+            vry = y[4] - OMEGA * rx
+            alpha_t, vm = total_angle(y[6], y[7], y[8], y[9], vrx, vry, y[5], cb)
+            a = o + A_ROW * V
+            p = o + P_ROW * V
+            g = MU / (rmag * rmag)
+            P_int = _ld(W, a) - _ld(W, a + V) * _ld(W, a + 2 * V) * (h - _ld(W, a + 3 * V))
+            P0 = _ld(W, p)
+            P = P0 if first else P_int
+            m = mb + _ld(W, p + V)
+            eps, amp, freq, phase, L = (_ld(W, p + 2 * V), _ld(W, p + 3 * V), _ld(W, p + 4 * V),
+                                        _ld(W, p + 5 * V), _ld(W, p + 6 * V))
+            dispersed = eps != 0.0 or amp != 0.0
+            sn = sin_moderate(TWO_PI * freq * t + phase)
+            g_t = amp * sn if dispersed else 0.0
+            num = -2.0 * m * a_x
+            den = vm * vm * area
+            M_prev = _ld(W, a + 4 * V)
+            M_prev2 = _ld(W, a + 8 * V)
+            M = 2.0 * M_prev - M_prev2 if (M_prev2 > 0.0 and M_prev2 < math.inf) else M_prev
+            M_t = vm / math.sqrt(gam * cfg[CFG_GAS_CONSTANT] / cfg[CFG_MOLAR_MASS] * cfg[CFG_T_GUESS])
+            M = M if (M > 0.0 and M < math.inf) else M_t
+            sq = math.sqrt(abs(gam * P))
+            _st(X, XS_M * NG + s, M)
+            _st(X, XS_ND * NG + s, num / den)
+            _st(X, XS_VGP * NG + s, vm / sq if P > 0.0 else math.nan)
+            _st(X, XS_P * NG + s, P)
+            _st(X, XS_DISP * NG + s, eps * L + (1.0 - abs(eps) * L) * g_t)
+            _st(X, XS_DISPERSED * NG + s, 1.0 if dispersed else 0.0)
+            _st(X, XS_V * NG + s, vm)
+            _st(X, XS_G * NG + s, g)
+            _st(X, XS_H * NG + s, h)
+            _st(X, XS_AT * NG + s, alpha_t)
+
+
+@njit(forceinline=True)
+def _atm_cells(W, X, b0, b1, ca_mach, ca_alpha, ca_table):
+    """Pass 1b (scalar): the alpha_T cell, and the C_A cell of the last node at this alpha_T
+    (state ATM_FALLBACK where there is none)."""
+    V = LANES
+    NG = GROUP_LANES
+    last = ca_mach.shape[0] - 2
+    for b in range(b0, b1):
+        for l in range(V):
+            s = (b - b0) * V + l
+            a = b * (ROWS * V) + l + A_ROW * V
+            ci_f, cj_f = W[a + 9 * V], W[a + 10 * V]
+            cj = int(cj_f) if cj_f == cj_f else -1
+            j, wy, fy = locate_from(ca_alpha, X[XS_AT * NG + s], cj)
+            X[XS_J * NG + s] = j
+            X[XS_FY * NG + s] = fy
+            if ci_f == ci_f:
+                i = int(ci_f)
+                c0 = _lerp(ca_table[i, j], ca_table[i, j + 1], wy)
+                c1 = _lerp(ca_table[i + 1, j], ca_table[i + 1, j + 1], wy)
+                X[XS_C0 * NG + s] = c0
+                X[XS_C1 * NG + s] = c1
+                X[XS_XA * NG + s] = ca_mach[i]
+                X[XS_XB * NG + s] = ca_mach[i + 1]
+                X[XS_DCA * NG + s] = (c1 - c0) / (ca_mach[i + 1] - ca_mach[i])
+                X[XS_LO * NG + s] = 1.0 if i == 0 else 0.0
+                X[XS_HI * NG + s] = 1.0 if i == last else 0.0
+                X[XS_STATE * NG + s] = ATM_ACTIVE
+            else:
+                X[XS_STATE * NG + s] = ATM_FALLBACK
+
+
+@njit(forceinline=True)
+def _atm_iterate(X, n, cfg):
+    """Pass 2 (vector code): atm_step's Mach iteration for lanes [0, n) in their cells; a lane
+    whose iterate leaves its cell stops as ATM_FALLBACK. Returns the iterations run."""
+    NG = GROUP_LANES
+    tol = cfg[CFG_TOL]
+    max_iter = int(cfg[CFG_MAX_ITER])
+    it = 0
+    while it < max_iter:
+        it += 1
+        n_active = 0
+        for s in range(n):
+            state = _ld(X, XS_STATE * NG + s)
+            M = _ld(X, XS_M * NG + s)
+            xa = _ld(X, XS_XA * NG + s)
+            xb = _ld(X, XS_XB * NG + s)
+            c0 = _ld(X, XS_C0 * NG + s)
+            c1 = _ld(X, XS_C1 * NG + s)
+            disp = _ld(X, XS_DISP * NG + s)
+            # locate_from's (weight, flag) in this cell: inside, or clamped at a table end
+            inside = xa <= M and M < xb
+            lo = _ld(X, XS_LO * NG + s) != 0.0 and M < xa
+            hi = _ld(X, XS_HI * NG + s) != 0.0 and M >= xb
+            fx = lo or (hi and M > xb)
+            wx = 0.0 if lo else (1.0 if hi else (M - xa) / (xb - xa))
+            ca = (1.0 - wx) * c0 + wx * c1
+            dca = 0.0 if fx else _ld(X, XS_DCA * NG + s)
+            sig, dsig = sigma_ca_slope(M, cfg)
+            dca_d = dca * (1.0 + sig * disp) + dsig * ca * disp
+            ca_d = ca + sig * ca * disp
+            dispersed = _ld(X, XS_DISPERSED * NG + s) != 0.0
+            dca = dca_d if dispersed else dca
+            ca = ca_d if dispersed else ca
+            inv_ca = 1.0 / ca
+            rho = _ld(X, XS_ND * NG + s) * inv_ca
+            ok = rho > 0.0 and _ld(X, XS_P * NG + s) > 0.0
+            m_new = _ld(X, XS_VGP * NG + s) * math.sqrt(abs(rho))
+            conv = abs(m_new - M) <= tol * m_new
+            slope = 1.0 + 0.5 * m_new * dca * inv_ca
+            m_next = M + (m_new - M) / slope if slope > 0.1 else m_new
+            m_next = m_next if m_next > 0.0 else m_new
+            active = state == ATM_ACTIVE
+            in_cell = inside or lo or hi
+            upd = active and in_cell
+            new_state = (ATM_FALLBACK if not in_cell else
+                         (ATM_INVALID if not ok else (ATM_CONVERGED if conv else ATM_ACTIVE)))
+            M_out = math.nan if not ok else (m_new if conv else m_next)
+            _st(X, XS_STATE * NG + s, new_state if active else state)
+            _st(X, XS_M * NG + s, M_out if upd else M)
+            _st(X, XS_RHO * NG + s, rho if upd else _ld(X, XS_RHO * NG + s))
+            _st(X, XS_CA * NG + s, ca if upd else _ld(X, XS_CA * NG + s))
+            _st(X, XS_FX * NG + s, (1.0 if fx else 0.0) if upd else _ld(X, XS_FX * NG + s))
+            n_active += 1 if (upd and ok and not conv) else 0
+        if n_active == 0:
+            break
+    return it
+
+
+@njit(forceinline=True)
+def _blk_atm(k, W, X, b0, b1, cur, t, first, im, lev, LEVER, cb, cfg, mass_t, mass_kg, ca_mach,
+             ca_alpha, ca_table, status):
+    """The atmosphere update of blocks [b0, b1) at node k (the passes above, then pass 3)."""
+    V = LANES
+    NG = GROUP_LANES
+    mb = mass_at(t, mass_t, mass_kg)
+    _atm_flow(W, X, b0, b1, cur, t, first, im, mb, lev, LEVER, cb, cfg)
+    _atm_cells(W, X, b0, b1, ca_mach, ca_alpha, ca_table)
+    _atm_iterate(X, (b1 - b0) * V, cfg)
+    mm, ru = cfg[CFG_MOLAR_MASS], cfg[CFG_GAS_CONSTANT]
+    for b in range(b0, b1):
+        for l in range(V):
+            o = b * (ROWS * V) + l
+            s = (b - b0) * V + l
+            i = b * V + l
+            a = o + A_ROW * V
+            state = X[XS_STATE * NG + s]
+            if state == ATM_FALLBACK:
+                c = _ld24(W, o + C_ROW * V)
+                y = _ld10(W, o + Y_ROW[cur] * V)
+                st = (W[a], W[a + V], W[a + 2 * V], W[a + 3 * V], W[a + 4 * V], W[a + 8 * V],
+                      W[a + 9 * V], W[a + 10 * V])
+                p = o + P_ROW * V
+                par = (W[p], W[p + V], W[p + 2 * V], W[p + 3 * V], W[p + 4 * V], W[p + 5 * V],
+                       W[p + 6 * V])
+                rho, P, T, M, qbar, ca, g, h, nc, oot, inv, ci, cj = _atm_lane(
+                    t, first, y, c, im, lev, LEVER, cb, st, par, cfg, mass_t, mass_kg, ca_mach,
+                    ca_alpha, ca_table)
+                W[a + 9 * V] = ci
+            else:
+                rho, P, M, ca = X[XS_RHO * NG + s], X[XS_P * NG + s], X[XS_M * NG + s], X[XS_CA * NG + s]
+                g, h, vm = X[XS_G * NG + s], X[XS_H * NG + s], X[XS_V * NG + s]
+                T = P * mm / (rho * ru)
+                qbar = 0.5 * rho * vm * vm
+                nc = 1 if state == ATM_ACTIVE else 0
+                inv = 1 if state == ATM_INVALID else 0
+                oot = int(X[XS_FY * NG + s]) | int(X[XS_FX * NG + s])
+                cj = X[XS_J * NG + s]
+            W[a + 8 * V] = W[a + 4 * V]
+            W[a] = P
+            W[a + V] = rho
+            W[a + 2 * V] = g
+            W[a + 3 * V] = h
+            W[a + 4 * V] = M
+            W[a + 5 * V] = T
+            W[a + 6 * V] = qbar
+            W[a + 7 * V] = ca
+            W[a + 10 * V] = cj
+            status[i, 1] += 1
+            status[i, 2] += nc
+            status[i, 3] += oot
+            status[i, 4] += inv
+
+
 @njit
-def _blk_post(k, W, b0, b1, cur, node_time, node_imu, lev, lever_on, cb, out_nodes, jo, atm_nodes,
+def _blk_post(k, W, X, b0, b1, cur, node_time, node_imu, lev, lever_on, cb, out_nodes, jo, atm_nodes,
               cfg, mass_t, mass_kg, ca_mach, ca_alpha, ca_table, prof, status):
     """Atmosphere update and output at node k for blocks [b0, b1); returns the next output index."""
     V = LANES
     in_atm = atm_nodes[0] <= k <= atm_nodes[1]
     t = node_time[k]
     if in_atm:
-        im = _tuple9(node_imu[k])
-        first = k == atm_nodes[0]
-        for b in range(b0, b1):
-            for l in range(V):
-                o = b * (ROWS * V) + l
-                i = b * V + l
-                c = _ld24(W, o + C_ROW * V)
-                y = _ld10(W, o + Y_ROW[cur] * V)
-                a = o + A_ROW * V
-                st = (W[a], W[a + V], W[a + 2 * V], W[a + 3 * V], W[a + 4 * V], W[a + 8 * V],
-                      W[a + 9 * V], W[a + 10 * V])
-                p = o + P_ROW * V
-                par = (W[p], W[p + V], W[p + 2 * V], W[p + 3 * V], W[p + 4 * V], W[p + 5 * V],
-                       W[p + 6 * V])
-                r = _atm_lane(t, first, y, c, im, lev, lever_on, cb, st, par, cfg, mass_t,
-                              mass_kg, ca_mach, ca_alpha, ca_table)
-                W[a + 8 * V] = W[a + 4 * V]
-                W[a] = r[1]
-                W[a + V] = r[0]
-                W[a + 2 * V] = r[6]
-                W[a + 3 * V] = r[7]
-                W[a + 4 * V] = r[3]
-                W[a + 5 * V] = r[2]
-                W[a + 6 * V] = r[4]
-                W[a + 7 * V] = r[5]
-                W[a + 9 * V] = r[11]
-                W[a + 10 * V] = r[12]
-                status[i, 1] += 1
-                status[i, 2] += r[8]
-                status[i, 3] += r[9]
-                status[i, 4] += r[10]
+        _blk_atm(k, W, X, b0, b1, cur, t, k == atm_nodes[0], _tuple9(node_imu[k]), lev, lever_on, cb,
+                 cfg, mass_t, mass_kg, ca_mach, ca_alpha, ca_table, status)
     if jo < out_nodes.shape[0] and k == out_nodes[jo]:
         with_atm = prof.shape[1] > N_NAV_Q
         for b in range(b0, b1):
@@ -688,6 +891,7 @@ def _blocks_impl(node_imu, node_time, seg_nodes, seg_h, seg_corr, x0, coef, C, l
     V = LANES
     n_blocks = x0.shape[0] // V
     W = np.empty(n_blocks * ROWS * V)
+    X = np.empty(N_XS * GROUP_LANES)  # atmosphere scratch of one group
     cb = _cb_tuple(cb_m)
     lev = (lev_a[0], lev_a[1], lev_a[2])
     n_out = out_nodes.shape[0]
@@ -702,7 +906,7 @@ def _blocks_impl(node_imu, node_time, seg_nodes, seg_h, seg_corr, x0, coef, C, l
         cur = np.int64(2)
         k = seg_nodes[0, 0]
         # np.int64(...) keeps helper signatures non-literal (one compiled version each)
-        jo = _blk_post(k, W, b0, b1, np.int64(2), node_time, node_imu, lev, LEVER, cb, out_nodes, np.int64(0),
+        jo = _blk_post(k, W, X, b0, b1, np.int64(2), node_time, node_imu, lev, LEVER, cb, out_nodes, np.int64(0),
                        atm_nodes, cfg, mass_t, mass_kg, ca_mach, ca_alpha, ca_table, prof, status)
         nxt = out_nodes[jo] if jo < n_out else big
         for s in range(seg_nodes.shape[0]):
@@ -715,7 +919,7 @@ def _blocks_impl(node_imu, node_time, seg_nodes, seg_h, seg_corr, x0, coef, C, l
                 _blk_rk4(W, b0, b1, 2 - i, 1 - i, h, _tuple9(node_imu[n0 + i]),
                          _tuple9(node_imu[n0 + i + 1]), lev, LEVER)
                 k = n0 + i + 1
-                jo = _blk_post(k, W, b0, b1, 1 - i, node_time, node_imu, lev, LEVER, cb, out_nodes,
+                jo = _blk_post(k, W, X, b0, b1, 1 - i, node_time, node_imu, lev, LEVER, cb, out_nodes,
                                jo, atm_nodes, cfg, mass_t, mass_kg, ca_mach, ca_alpha, ca_table,
                                prof, status)
                 nxt = out_nodes[jo] if jo < n_out else big
@@ -731,7 +935,7 @@ def _blocks_impl(node_imu, node_time, seg_nodes, seg_h, seg_corr, x0, coef, C, l
                              lev, LEVER)
                 k += 1
                 if k == nxt or (k >= a0 and k <= a1):
-                    jo = _blk_post(k, W, b0, b1, np.int64(2), node_time, node_imu, lev, LEVER, cb, out_nodes,
+                    jo = _blk_post(k, W, X, b0, b1, np.int64(2), node_time, node_imu, lev, LEVER, cb, out_nodes,
                                    jo, atm_nodes, cfg, mass_t, mass_kg, ca_mach, ca_alpha,
                                    ca_table, prof, status)
                     nxt = out_nodes[jo] if jo < n_out else big
@@ -742,7 +946,7 @@ def _blocks_impl(node_imu, node_time, seg_nodes, seg_h, seg_corr, x0, coef, C, l
                              lev, LEVER)
                 k += 1
                 if k == nxt or (k >= a0 and k <= a1):
-                    jo = _blk_post(k, W, b0, b1, np.int64(1), node_time, node_imu, lev, LEVER, cb, out_nodes,
+                    jo = _blk_post(k, W, X, b0, b1, np.int64(1), node_time, node_imu, lev, LEVER, cb, out_nodes,
                                    jo, atm_nodes, cfg, mass_t, mass_kg, ca_mach, ca_alpha,
                                    ca_table, prof, status)
                     nxt = out_nodes[jo] if jo < n_out else big
@@ -753,7 +957,7 @@ def _blocks_impl(node_imu, node_time, seg_nodes, seg_h, seg_corr, x0, coef, C, l
                              lev, LEVER)
                 k += 1
                 if k == nxt or (k >= a0 and k <= a1):
-                    jo = _blk_post(k, W, b0, b1, np.int64(0), node_time, node_imu, lev, LEVER, cb, out_nodes,
+                    jo = _blk_post(k, W, X, b0, b1, np.int64(0), node_time, node_imu, lev, LEVER, cb, out_nodes,
                                    jo, atm_nodes, cfg, mass_t, mass_kg, ca_mach, ca_alpha,
                                    ca_table, prof, status)
                     nxt = out_nodes[jo] if jo < n_out else big

@@ -1,11 +1,11 @@
-"""The polynomial inverse tangent of the hot loops against libm's atan2."""
+"""The polynomial inverse tangent and sine of the hot loops against libm."""
 
 import math
 
 import numpy as np
 from numba import njit
 
-from instar_dask.core.fastmath import atan2_upper, atan_nonneg
+from instar_dask.core.fastmath import atan2_upper, atan_nonneg, sin_moderate
 
 
 @njit
@@ -43,3 +43,22 @@ def test_axes_and_nan():
     assert got[0] == 0.0 and got[1] == math.pi / 2 and got[2] == math.pi
     assert abs(got[3] - math.pi / 2) < 1e-15
     assert np.isnan(got[4]) and np.isnan(got[5])
+
+
+@njit
+def _sin(x):
+    out = np.empty(x.size)
+    for i in range(x.size):
+        out[i] = sin_moderate(x[i])
+    return out
+
+
+def test_sine_matches_libm_to_an_ulp_of_one_below_a_million_radians():
+    rng = np.random.default_rng(5)
+    x = np.concatenate([np.linspace(-40.0, 40.0, 400_001), rng.uniform(-1e6, 1e6, 100_000),
+                        np.arange(-64, 65) * (math.pi / 4), [0.0, -0.0, 1e-300, 5e-324]])
+    got = _sin(x)
+    assert np.max(np.abs(got - np.sin(x))) <= 2.3e-16  # |sin| <= 1: an ulp of 1 at most
+    tiny = np.abs(x) < 1e-3
+    np.testing.assert_allclose(got[tiny], np.sin(x[tiny]), rtol=2.3e-16, atol=0)
+    assert np.all(np.isnan(_sin(np.array([1e6, -2e7, np.inf, np.nan]))))

@@ -12,6 +12,7 @@ import pytest
 from scipy.integrate import solve_ivp
 from scipy.linalg import expm
 
+from instar_dask.core import atmosphere as atm
 from instar_dask.core import frames
 from instar_dask.core import navigation as nav
 from instar_dask.core.gravity import gravity_j2
@@ -300,7 +301,7 @@ def assert_batched_equals_one_case(nodes, x0, coef, out, **kw):
     par = kw.pop("atm_par", None)
     parp = None if par is None else np.concatenate([par, np.repeat(par[:1], pad, 0)])
     prof_b, final_b, status_b = nav.run_blocks(nodes, xp, cp, C_MSL, out, atm_par=parp, **kw)
-    assert np.all(np.isfinite(prof_b[:, :, :k])) and np.all(np.isfinite(final_b))
+    assert np.all(np.isfinite(prof_b[:, :nav.N_NAV_Q, :k])) and np.all(np.isfinite(final_b))
     for i in range(k):
         prof_1, final_1, status_1 = nav.run_one(nodes, x0[i], coef[i], C_MSL, out,
                                                 atm_par=None if par is None else par[i], **kw)
@@ -338,6 +339,38 @@ def test_batched_equals_one_case_with_a_lever_arm(msl):
     nodes, _ = make_nodes(sf, w, rate_derivative=True)
     x0, coef = dispersed_cases(msl, 17)
     assert_batched_equals_one_case(nodes, x0, coef, every_node(nodes)[::50], lever=np.array([0.1, -0.2, 0.5]))
+
+
+def test_batched_atmosphere_equals_one_case_bit_for_bit(msl):
+    """The batched kernel's atmosphere (all lanes' Mach iterations side by side in their C_A
+    cells, a lane that leaves its cell redone alone) = the one-case kernel's, bit for bit:
+    dispersed and undispersed cases, Mach crossing every cell, clamped below and above the
+    table, steps with a_x >= 0 (invalid), a mass step."""
+    n = 2401
+    t = -10.0 + DT * np.arange(n)
+    rng = np.random.default_rng(3)
+    sf = np.stack([0.3 * np.sin(0.7 * t), -0.2 * np.cos(0.4 * t),
+                   -40.0 * np.exp(-(((t - 1.0) / 2.5) ** 2)) + 0.02], axis=1) + rng.normal(0, 0.02, (n, 3))
+    w = np.radians(2.0) * np.stack([np.sin(1.3 * t), np.cos(0.9 * t + 0.3), np.sin(0.5 * t + 1.0)], axis=1)
+    nodes, _ = make_nodes(sf, w)
+    k = 21
+    x0, coef = dispersed_cases(msl, k)
+    mach = np.array([0.5, 2.0, 5.0, 8.0, 10.0, 11.0, 12.0, 14.0, 16.0])
+    alpha = np.radians([0.0, 5.0, 12.0, 20.0, 90.0, 180.0])
+    table = 1.4 + 0.05 * np.sin(mach)[:, None] + 0.1 * np.cos(alpha)[None, :] ** 2
+    mass = (np.array([-10.0, 0.0, 0.0, 5.0]), np.array([3150.0, 3150.0, 3000.0, 2990.0]))
+    win = nav.window_nodes(nodes["node_time"], nodes["seg_nodes"], -8.0, 1.0)
+    setup = (win, atm.atmosphere_config(15.9), *mass, mach, alpha, table)
+    on = (np.arange(k) % 3 != 0).astype(float)  # every third case undispersed
+    par = atm.atmosphere_params(20.0 * (1 + 0.1 * rng.normal(size=k)), 3.0 * rng.normal(size=k),
+                                rng.uniform(-1, 1, k) * on, rng.uniform(0, 1, k) * on,
+                                1 / rng.uniform(200, 400, k), rng.uniform(0, 2 * np.pi, k), 1.0)
+    prof, _, status = assert_batched_equals_one_case(nodes, x0, coef, every_node(nodes), vehicle_to_body=C_B_DS,
+                                                     atmosphere=setup, atm_par=par)
+    mach_out = prof[:, nav.N_NAV_Q + 3]
+    assert np.nanmin(mach_out) < mach[0] and np.nanmax(mach_out) > mach[-1]
+    n_atm, _, out_of_table, invalid = status[:, 1:].sum(0)
+    assert n_atm == k * (win[1] - win[0] + 1) and 0 < out_of_table < n_atm and 0 < invalid < n_atm
 
 
 def test_batch_results_do_not_depend_on_block_neighbours_or_padding(eq_setup):
