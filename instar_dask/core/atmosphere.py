@@ -218,45 +218,18 @@ def total_angle(q1, q2, q3, q4, vx, vy, vz, cb):
 
 
 @njit(forceinline=True)
-def atm_step(t, h, rmag, V, alpha_t, a_x, first, P_prev, rho_prev, g_prev, h_prev, M_prev, M_prev2,
-             P0, dmass, eps, amp, freq, phase, L, cfg, mass_t, mass_kg, ca_mach, ca_alpha, ca_table,
-             i_prev=-1, j_prev=-1):
-    """One sample of the reconstruction (steps 1-6 above).
-
-    Returns (rho, P, T, Mach, qbar, C_A, g, not_converged, out_of_table, invalid, i, j); the
-    7th-9th are 0/1 ints, (i, j) the C_A table cell (Mach, alpha_T) of the result, to pass as
-    (i_prev, j_prev) at the next sample: the searches then walk from the last cell (the same
-    cells as a fresh search, found with a compare or two; -1: search). ``first`` starts the
-    hydrostatic integration at P0. The first Mach guess extrapolates the last two samples'
-    Machs linearly (``M_prev2`` NaN: the last one).
-    """
-    g = MU / (rmag * rmag)
-    if first:
-        P = P0
-    else:
-        P = P_prev - rho_prev * g_prev * (h - h_prev)
-    m = mass_at(t, mass_t, mass_kg) + dmass
-    gam = cfg[CFG_GAMMA]
+def mach_iteration(M, nd, v_gp, P, disp, dispersed, j, wy, fy, i_prev, cfg, ca_mach, ca_table):
+    """Step 5: the fixed point rho <-> Mach at one sample from the guess M, rho = nd / C~_A(M),
+    G(M) = v_gp sqrt(rho), in the alpha_T cell (j, wy, fy) of the C_A table, the Mach cell
+    walk started from cell ``i_prev`` (-1: search). Returns (rho, Mach, C_A, converged,
+    invalid, out_of_table, Mach cell) (the 4th-6th 0/1 ints)."""
     tol = cfg[CFG_TOL]
     max_iter = int(cfg[CFG_MAX_ITER])
-    dispersed = eps != 0.0 or amp != 0.0
-    g_t = amp * sin_moderate(TWO_PI * freq * t + phase) if dispersed else 0.0
-    num = -2.0 * m * a_x
-    den = V * V * cfg[CFG_AREA]
-    M = M_prev
-    if M_prev2 > 0.0 and M_prev2 < math.inf:
-        M = 2.0 * M_prev - M_prev2
-    if not (M > 0.0 and M < math.inf):
-        M = V / math.sqrt(gam * cfg[CFG_GAS_CONSTANT] / cfg[CFG_MOLAR_MASS] * cfg[CFG_T_GUESS])
     rho = math.nan
     ca = math.nan
     oot = 0
     converged = 0
     invalid = 0
-    j, wy, fy = locate_from(ca_alpha, alpha_t, j_prev)  # alpha_T is fixed during the iteration
-    disp = eps * L + (1.0 - abs(eps) * L) * g_t  # Pinier factor: C~_A = C_A (1 + sigma(M) disp)
-    nd = num / den  # rho = nd / C_A
-    v_gp = V / math.sqrt(gam * P) if P > 0.0 else math.nan  # G(M) = v_gp sqrt(rho)
     i = i_prev
     for _ in range(max_iter):
         i, wx, fx = locate_from(ca_mach, M, i)
@@ -284,6 +257,44 @@ def atm_step(t, h, rmag, V, alpha_t, a_x, first, P_prev, rho_prev, g_prev, h_pre
         slope = 1.0 + 0.5 * m_new * dca * inv_ca
         m_next = M + (m_new - M) / slope if slope > 0.1 else m_new
         M = m_next if m_next > 0.0 else m_new
+    return rho, M, ca, converged, invalid, oot, i
+
+
+@njit(forceinline=True)
+def atm_step(t, h, rmag, V, alpha_t, a_x, first, P_prev, rho_prev, g_prev, h_prev, M_prev, M_prev2,
+             P0, dmass, eps, amp, freq, phase, L, cfg, mass_t, mass_kg, ca_mach, ca_alpha, ca_table,
+             i_prev=-1, j_prev=-1):
+    """One sample of the reconstruction (steps 1-6 above).
+
+    Returns (rho, P, T, Mach, qbar, C_A, g, not_converged, out_of_table, invalid, i, j); the
+    7th-9th are 0/1 ints, (i, j) the C_A table cell (Mach, alpha_T) of the result, to pass as
+    (i_prev, j_prev) at the next sample: the searches then walk from the last cell (the same
+    cells as a fresh search, found with a compare or two; -1: search). ``first`` starts the
+    hydrostatic integration at P0. The first Mach guess extrapolates the last two samples'
+    Machs linearly (``M_prev2`` NaN: the last one).
+    """
+    g = MU / (rmag * rmag)
+    if first:
+        P = P0
+    else:
+        P = P_prev - rho_prev * g_prev * (h - h_prev)
+    m = mass_at(t, mass_t, mass_kg) + dmass
+    gam = cfg[CFG_GAMMA]
+    dispersed = eps != 0.0 or amp != 0.0
+    g_t = amp * sin_moderate(TWO_PI * freq * t + phase) if dispersed else 0.0
+    num = -2.0 * m * a_x
+    den = V * V * cfg[CFG_AREA]
+    M = M_prev
+    if M_prev2 > 0.0 and M_prev2 < math.inf:
+        M = 2.0 * M_prev - M_prev2
+    if not (M > 0.0 and M < math.inf):
+        M = V / math.sqrt(gam * cfg[CFG_GAS_CONSTANT] / cfg[CFG_MOLAR_MASS] * cfg[CFG_T_GUESS])
+    j, wy, fy = locate_from(ca_alpha, alpha_t, j_prev)  # alpha_T is fixed during the iteration
+    disp = eps * L + (1.0 - abs(eps) * L) * g_t  # Pinier factor: C~_A = C_A (1 + sigma(M) disp)
+    nd = num / den  # rho = nd / C_A
+    v_gp = V / math.sqrt(gam * P) if P > 0.0 else math.nan  # G(M) = v_gp sqrt(rho)
+    rho, M, ca, converged, invalid, oot, i = mach_iteration(M, nd, v_gp, P, disp, dispersed, j, wy,
+                                                            fy, i_prev, cfg, ca_mach, ca_table)
     T = P * cfg[CFG_MOLAR_MASS] / (rho * cfg[CFG_GAS_CONSTANT])
     qbar = 0.5 * rho * V * V
     not_converged = 1 - converged - invalid

@@ -75,6 +75,7 @@ from instar_dask.core.atmosphere import (
     TWO_PI,
     atm_step,
     flow_angles,
+    mach_iteration,
     mass_at,
     sigma_ca_slope,
     total_angle,
@@ -637,14 +638,16 @@ def _blk_rk4(W, b0, b1, src, dst, h, im0, im1, lev, lever_on):
 # atm_step does before its Mach iteration, with the same expressions (vector code but for the
 # table lookups); pass 2 iterates all lanes side by side in each lane's C_A cell of the previous
 # node, for as long as the iterate stays where atm_step's cell walk would return that same cell
-# and weight (inside it, or clamped beyond an end cell of the table); pass 3 redoes with
-# _atm_lane itself any lane that left its cell or had none, and stores. Lanes side by side hide
+# and weight (inside it, or clamped beyond an end cell of the table); pass 3 runs atm_step's
+# own iteration for any lane that left its cell or had none, and stores. Lanes side by side hide
 # the latency of the divisions and square roots that one case's iteration chains one after
 # the other.
 XS_M, XS_ND, XS_VGP, XS_P, XS_DISP, XS_C0, XS_C1, XS_XA, XS_XB, XS_DCA = range(10)
 XS_STATE, XS_RHO, XS_CA, XS_V, XS_G, XS_H, XS_AT, XS_J, XS_FY, XS_FX, XS_DISPERSED = range(10, 21)
 XS_LO, XS_HI = 21, 22  # the cell is the table's first / last
-N_XS = 23
+XS_M0, XS_WY, XS_I = 23, 24, 25  # the Mach guess, the alpha_T weight, the Mach cell (-1: none)
+XS_CNT = 26  # 4 rows: the group's ATM_STATUS_NAMES counts, flushed to ``status`` at its end
+N_XS = 30
 GROUP_LANES = GROUP_BLOCKS * LANES
 ATM_ACTIVE, ATM_CONVERGED, ATM_INVALID, ATM_FALLBACK = 0.0, 1.0, 2.0, 3.0  # XS_STATE values
 
@@ -693,6 +696,7 @@ def _atm_flow(W, X, b0, b1, cur, t, first, im, mb, lev, LEVER, cb, cfg):
             M = M if (M > 0.0 and M < math.inf) else M_t
             sq = math.sqrt(abs(gam * P))
             _st(X, XS_M * NG + s, M)
+            _st(X, XS_M0 * NG + s, M)
             _st(X, XS_ND * NG + s, num / den)
             _st(X, XS_VGP * NG + s, vm / sq if P > 0.0 else math.nan)
             _st(X, XS_P * NG + s, P)
@@ -719,7 +723,10 @@ def _atm_cells(W, X, b0, b1, ca_mach, ca_alpha, ca_table):
             cj = int(cj_f) if cj_f == cj_f else -1
             j, wy, fy = locate_from(ca_alpha, X[XS_AT * NG + s], cj)
             X[XS_J * NG + s] = j
+            X[XS_WY * NG + s] = wy
             X[XS_FY * NG + s] = fy
+            X[XS_FX * NG + s] = 0.0
+            X[XS_I * NG + s] = ci_f if ci_f == ci_f else -1.0
             if ci_f == ci_f:
                 i = int(ci_f)
                 c0 = _lerp(ca_table[i, j], ca_table[i, j + 1], wy)
@@ -795,58 +802,62 @@ def _atm_iterate(X, n, cfg):
 
 
 @njit(forceinline=True)
-def _blk_atm(k, W, X, b0, b1, cur, t, first, im, lev, LEVER, cb, cfg, mass_t, mass_kg, ca_mach,
-             ca_alpha, ca_table, status):
-    """The atmosphere update of blocks [b0, b1) at node k (the passes above, then pass 3)."""
+def _atm_fallback(X, n, cfg, ca_mach, ca_table):
+    """Pass 3a (scalar): atm_step's own iteration (``mach_iteration``) from the guess, for the
+    lanes in [0, n) that left their cell or had none."""
+    NG = GROUP_LANES
+    for s in range(n):
+        if X[XS_STATE * NG + s] != ATM_FALLBACK:
+            continue
+        rho, M, ca, converged, invalid, oot, i = mach_iteration(
+            X[XS_M0 * NG + s], X[XS_ND * NG + s], X[XS_VGP * NG + s], X[XS_P * NG + s],
+            X[XS_DISP * NG + s], X[XS_DISPERSED * NG + s] != 0.0, int(X[XS_J * NG + s]),
+            X[XS_WY * NG + s], int(X[XS_FY * NG + s]), int(X[XS_I * NG + s]), cfg, ca_mach, ca_table)
+        X[XS_RHO * NG + s] = rho
+        X[XS_M * NG + s] = M
+        X[XS_CA * NG + s] = ca
+        X[XS_FX * NG + s] = oot
+        X[XS_I * NG + s] = i
+        X[XS_STATE * NG + s] = ATM_CONVERGED if converged else (ATM_INVALID if invalid else ATM_ACTIVE)
+
+
+@njit(forceinline=True)
+def _blk_atm(W, X, b0, b1, cur, t, first, im, lev, LEVER, cb, cfg, mass_t, mass_kg, ca_mach,
+             ca_alpha, ca_table):
+    """The atmosphere update of blocks [b0, b1) at one node: the passes above, then (pass 3b,
+    vector code) T = P M / (rho R), q = rho V^2 / 2, the stores and the status counts."""
     V = LANES
     NG = GROUP_LANES
-    mb = mass_at(t, mass_t, mass_kg)
-    _atm_flow(W, X, b0, b1, cur, t, first, im, mb, lev, LEVER, cb, cfg)
+    n = (b1 - b0) * V
+    _atm_flow(W, X, b0, b1, cur, t, first, im, mass_at(t, mass_t, mass_kg), lev, LEVER, cb, cfg)
     _atm_cells(W, X, b0, b1, ca_mach, ca_alpha, ca_table)
-    _atm_iterate(X, (b1 - b0) * V, cfg)
+    _atm_iterate(X, n, cfg)
+    _atm_fallback(X, n, cfg, ca_mach, ca_table)
     mm, ru = cfg[CFG_MOLAR_MASS], cfg[CFG_GAS_CONSTANT]
     for b in range(b0, b1):
         for l in range(V):
-            o = b * (ROWS * V) + l
             s = (b - b0) * V + l
-            i = b * V + l
-            a = o + A_ROW * V
-            state = X[XS_STATE * NG + s]
-            if state == ATM_FALLBACK:
-                c = _ld24(W, o + C_ROW * V)
-                y = _ld10(W, o + Y_ROW[cur] * V)
-                st = (W[a], W[a + V], W[a + 2 * V], W[a + 3 * V], W[a + 4 * V], W[a + 8 * V],
-                      W[a + 9 * V], W[a + 10 * V])
-                p = o + P_ROW * V
-                par = (W[p], W[p + V], W[p + 2 * V], W[p + 3 * V], W[p + 4 * V], W[p + 5 * V],
-                       W[p + 6 * V])
-                rho, P, T, M, qbar, ca, g, h, nc, oot, inv, ci, cj = _atm_lane(
-                    t, first, y, c, im, lev, LEVER, cb, st, par, cfg, mass_t, mass_kg, ca_mach,
-                    ca_alpha, ca_table)
-                W[a + 9 * V] = ci
-            else:
-                rho, P, M, ca = X[XS_RHO * NG + s], X[XS_P * NG + s], X[XS_M * NG + s], X[XS_CA * NG + s]
-                g, h, vm = X[XS_G * NG + s], X[XS_H * NG + s], X[XS_V * NG + s]
-                T = P * mm / (rho * ru)
-                qbar = 0.5 * rho * vm * vm
-                nc = 1 if state == ATM_ACTIVE else 0
-                inv = 1 if state == ATM_INVALID else 0
-                oot = int(X[XS_FY * NG + s]) | int(X[XS_FX * NG + s])
-                cj = X[XS_J * NG + s]
-            W[a + 8 * V] = W[a + 4 * V]
-            W[a] = P
-            W[a + V] = rho
-            W[a + 2 * V] = g
-            W[a + 3 * V] = h
-            W[a + 4 * V] = M
-            W[a + 5 * V] = T
-            W[a + 6 * V] = qbar
-            W[a + 7 * V] = ca
-            W[a + 10 * V] = cj
-            status[i, 1] += 1
-            status[i, 2] += nc
-            status[i, 3] += oot
-            status[i, 4] += inv
+            a = b * (ROWS * V) + l + A_ROW * V
+            state = _ld(X, XS_STATE * NG + s)
+            rho, P, M = _ld(X, XS_RHO * NG + s), _ld(X, XS_P * NG + s), _ld(X, XS_M * NG + s)
+            vm = _ld(X, XS_V * NG + s)
+            oot = 1.0 if (_ld(X, XS_FY * NG + s) != 0.0 or _ld(X, XS_FX * NG + s) != 0.0) else 0.0
+            _st(W, a + 8 * V, _ld(W, a + 4 * V))
+            _st(W, a, P)
+            _st(W, a + V, rho)
+            _st(W, a + 2 * V, _ld(X, XS_G * NG + s))
+            _st(W, a + 3 * V, _ld(X, XS_H * NG + s))
+            _st(W, a + 4 * V, M)
+            _st(W, a + 5 * V, P * mm / (rho * ru))
+            _st(W, a + 6 * V, 0.5 * rho * vm * vm)
+            _st(W, a + 7 * V, _ld(X, XS_CA * NG + s))
+            _st(W, a + 9 * V, _ld(X, XS_I * NG + s))
+            _st(W, a + 10 * V, _ld(X, XS_J * NG + s))
+            c = XS_CNT * NG + s
+            _st(X, c, _ld(X, c) + 1.0)
+            _st(X, c + NG, _ld(X, c + NG) + (1.0 if state == ATM_ACTIVE else 0.0))
+            _st(X, c + 2 * NG, _ld(X, c + 2 * NG) + oot)
+            _st(X, c + 3 * NG, _ld(X, c + 3 * NG) + (1.0 if state == ATM_INVALID else 0.0))
 
 
 @njit
@@ -857,8 +868,8 @@ def _blk_post(k, W, X, b0, b1, cur, node_time, node_imu, lev, lever_on, cb, out_
     in_atm = atm_nodes[0] <= k <= atm_nodes[1]
     t = node_time[k]
     if in_atm:
-        _blk_atm(k, W, X, b0, b1, cur, t, k == atm_nodes[0], _tuple9(node_imu[k]), lev, lever_on, cb,
-                 cfg, mass_t, mass_kg, ca_mach, ca_alpha, ca_table, status)
+        _blk_atm(W, X, b0, b1, cur, t, k == atm_nodes[0], _tuple9(node_imu[k]), lev, lever_on, cb,
+                 cfg, mass_t, mass_kg, ca_mach, ca_alpha, ca_table)
     if jo < out_nodes.shape[0] and k == out_nodes[jo]:
         with_atm = prof.shape[1] > N_NAV_Q
         for b in range(b0, b1):
@@ -891,7 +902,7 @@ def _blocks_impl(node_imu, node_time, seg_nodes, seg_h, seg_corr, x0, coef, C, l
     V = LANES
     n_blocks = x0.shape[0] // V
     W = np.empty(n_blocks * ROWS * V)
-    X = np.empty(N_XS * GROUP_LANES)  # atmosphere scratch of one group
+    X = np.zeros(N_XS * GROUP_LANES)  # atmosphere scratch of one group
     cb = _cb_tuple(cb_m)
     lev = (lev_a[0], lev_a[1], lev_a[2])
     n_out = out_nodes.shape[0]
@@ -903,6 +914,8 @@ def _blocks_impl(node_imu, node_time, seg_nodes, seg_h, seg_corr, x0, coef, C, l
     for b0 in range(0, n_blocks, GROUP_BLOCKS):
         b1 = min(b0 + GROUP_BLOCKS, n_blocks)
         _blk_init(W, b0, b1, x0, coef, atm_par)
+        for j in range(XS_CNT * GROUP_LANES, (XS_CNT + 4) * GROUP_LANES):
+            X[j] = 0.0
         cur = np.int64(2)
         k = seg_nodes[0, 0]
         # np.int64(...) keeps helper signatures non-literal (one compiled version each)
@@ -972,6 +985,8 @@ def _blocks_impl(node_imu, node_time, seg_nodes, seg_h, seg_corr, x0, coef, C, l
                     if not math.isfinite(x):
                         bad = 1
                 status[i, 0] = bad
+                for j in range(4):
+                    status[i, 1 + j] += int(X[(XS_CNT + j) * GROUP_LANES + (b - b0) * V + l])
 
 
 @njit
