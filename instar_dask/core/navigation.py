@@ -319,13 +319,9 @@ def _nav_outputs(t, y, cb):
 
 
 @njit(forceinline=True)
-def _atm_lane(t, first, y, c, im, lev, LEVER, cb, st, par, cfg, mass_t, mass_kg, ca_mach,
-              ca_alpha, ca_table):
-    """Atmosphere update of one case at one node; st = (P, rho, g, h, Mach, Mach one node
-    earlier, C_A cell i, j (NaN: none)) of the last node.
-
-    Returns (rho, P, T, Mach, qbar, C_A, g, h, not_converged, out_of_table, invalid, i, j).
-    """
+def _flow(y, c, im, lev, LEVER, cb):
+    """(a_x [m/s^2], |r| [m], h [m], alpha_T [rad], |V_rel| [m/s]) of state y at a node: what
+    the atmosphere step needs of the trajectory."""
     ax, ay, az, _, _, _ = _sensed(c, im, lev, LEVER)
     a_x = cb[0] * ax + cb[1] * ay + cb[2] * az
     rx, ry, rz = y[0], y[1], y[2]
@@ -334,6 +330,18 @@ def _atm_lane(t, first, y, c, im, lev, LEVER, cb, st, par, cfg, mass_t, mass_kg,
     vrx = y[3] + OMEGA * ry
     vry = y[4] - OMEGA * rx
     alpha_t, vm = total_angle(y[6], y[7], y[8], y[9], vrx, vry, y[5], cb)
+    return a_x, rmag, h, alpha_t, vm
+
+
+@njit(forceinline=True)
+def _atm_lane(t, first, y, c, im, lev, LEVER, cb, st, par, cfg, mass_t, mass_kg, ca_mach,
+              ca_alpha, ca_table):
+    """Atmosphere update of one case at one node; st = (P, rho, g, h, Mach, Mach one node
+    earlier, C_A cell i, j (NaN: none)) of the last node.
+
+    Returns (rho, P, T, Mach, qbar, C_A, g, h, not_converged, out_of_table, invalid, i, j).
+    """
+    a_x, rmag, h, alpha_t, vm = _flow(y, c, im, lev, LEVER, cb)
     ci = int(st[6]) if st[6] == st[6] else -1
     cj = int(st[7]) if st[7] == st[7] else -1
     rho, P, T, M, qbar, ca, g, nc, oot, inv, ci, cj = atm_step(
@@ -667,14 +675,7 @@ def _atm_flow(W, X, b0, b1, cur, t, first, im, mb, lev, LEVER, cb, cfg):
             s = (b - b0) * V + l
             c = _ld24(W, o + C_ROW * V)
             y = _ld10(W, o + yr * V)
-            ax, ay, az, _, _, _ = _sensed(c, im, lev, LEVER)
-            a_x = cb[0] * ax + cb[1] * ay + cb[2] * az
-            rx, ry, rz = y[0], y[1], y[2]
-            rmag = math.sqrt(rx * rx + ry * ry + rz * rz)
-            h = rmag - R_EQ
-            vrx = y[3] + OMEGA * ry
-            vry = y[4] - OMEGA * rx
-            alpha_t, vm = total_angle(y[6], y[7], y[8], y[9], vrx, vry, y[5], cb)
+            a_x, rmag, h, alpha_t, vm = _flow(y, c, im, lev, LEVER, cb)
             a = o + A_ROW * V
             p = o + P_ROW * V
             g = MU / (rmag * rmag)
