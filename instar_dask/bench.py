@@ -135,6 +135,14 @@ def cpu_info() -> dict:
     return info
 
 
+def _kernel_vector_bits(cpu_bits: int) -> int:
+    """The vector width the kernels are compiled for (LLVM prefers 256 bits on Intel AVX-512
+    parts unless :func:`instar_dask.core._jit.allow_512_bit_vectors` lifted that)."""
+    from instar_dask.core import _jit
+
+    return 512 if _jit.WIDE_VECTORS else min(cpu_bits, 256)
+
+
 def _add_chain(n, x, y):
     for _ in range(n):
         x = x + y
@@ -543,6 +551,7 @@ def run_bench(imu=None, cases: int = 256, seconds_budget: float = 40.0, *, numpy
         "cpu": info["model"],
         "cores": cores,
         "vector": info["vector_note"],
+        "kernel_vector_bits": _kernel_vector_bits(info["vector_bits"]),
         "vector_bits": info["vector_bits"],
         "clock_ghz": clock,
         "clock_source": f"measured: dependent add chain, {lat}-cycle add latency assumed",
@@ -581,7 +590,8 @@ def format_bench(d: dict) -> str:
     """A short human-readable report of :func:`run_bench`."""
     fb = d["flop_breakdown"]
     lines = [
-        f"CPU           {d['cpu']}, {d['cores']} cores, {d['vector']}",
+        f"CPU           {d['cpu']}, {d['cores']} cores, {d['vector']}; kernels use "
+        f"{d['kernel_vector_bits']}-bit vectors",
         f"clock         {d['clock_ghz']:.2f} GHz ({d['clock_source']}; lscpu max MHz: {d['max_mhz_lscpu']})",
         f"peak          {d['peak_gflops_per_core']:.1f} GFLOP/s per core ({d['fma_flops_per_cycle']} flops/cycle); "
         f"measured mul+add streams: {d['measured_mul_add_gflops_1_thread']:.1f} GFLOP/s on 1 thread, "

@@ -28,7 +28,8 @@ def _allowed(mod: str, allowed: set[str]) -> bool:
 def test_core_imports_only_core_numpy_numba_math():
     bad = {}
     for path in (PKG / "core").rglob("*.py"):
-        wrong = {m for m in _imports(path) if not _allowed(m, CORE_ALLOWED) and m != "__future__"}
+        allowed = CORE_ALLOWED | ({"os"} if path.name == "_jit.py" else set())  # numba's target env
+        wrong = {m for m in _imports(path) if not _allowed(m, allowed) and m != "__future__"}
         if wrong:
             bad[str(path.relative_to(PKG))] = sorted(wrong)
     assert not bad, f"core modules import outside core/numpy/numba/math: {bad}"

@@ -1,0 +1,48 @@
+"""The vector-width setting of the kernels (core._jit.allow_512_bit_vectors)."""
+
+import os
+import subprocess
+import sys
+
+import llvmlite.binding as llb
+import pytest
+
+PROBE = ("import os, instar_dask.core._jit as j; "
+         "print(j.WIDE_VECTORS, os.environ.get('NUMBA_CPU_FEATURES', ''))")
+
+
+def _probe(**env):
+    base = {k: v for k, v in os.environ.items() if not k.startswith("NUMBA_CPU")
+            and k != "INSTAR_DASK_VECTOR_BITS"}
+    return subprocess.run([sys.executable, "-c", PROBE], env={**base, **env}, capture_output=True,
+                          text=True, timeout=120)
+
+
+HAS_AVX512 = bool(llb.get_host_cpu_features().get("avx512f", False))
+
+
+def test_wide_vectors_follow_the_cpu():
+    r = _probe()
+    assert r.returncode == 0, r.stderr
+    wide, features = r.stdout.split(" ", 1)
+    assert wide == str(HAS_AVX512)
+    if HAS_AVX512:
+        assert features.strip().endswith(",-prefer-256-bit") and "+avx512f" in features
+    else:
+        assert features.strip() == ""
+
+
+def test_user_settings_win():
+    r = _probe(INSTAR_DASK_VECTOR_BITS="256")
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "False"
+    r = _probe(NUMBA_CPU_NAME="haswell")
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "False"
+
+
+@pytest.mark.parametrize("value", ["128", "wide"])
+def test_bad_vector_bits_is_named(value):
+    r = _probe(INSTAR_DASK_VECTOR_BITS=value)
+    assert r.returncode != 0
+    assert f"INSTAR_DASK_VECTOR_BITS={value!r}" in r.stderr and "512" in r.stderr and "256" in r.stderr
