@@ -34,6 +34,8 @@ from collections import Counter
 
 import numpy as np
 
+from instar_dask.core.fastmath import fma
+
 ARC_STEPS = 196_400  # t0 - 10 s .. t0 + 972 s at 200 Hz
 MC_CASES = 50_000
 
@@ -180,17 +182,25 @@ def _mul_add_streams(n, y, a):
     return a[0]
 
 
-def measure_fp_throughput(threads: int = 1, seconds: float = 0.3) -> float:
+def _fma_streams(n, y, a):
+    for _ in range(n):
+        for j in range(64):
+            a[j] = fma(a[j], 0.999999, y)
+    return a[0]
+
+
+def measure_fp_throughput(threads: int = 1, seconds: float = 0.3, *, fused: bool = False) -> float:
     """Measured multiply + add throughput [GFLOP/s per thread] with ``threads`` threads busy.
 
-    64 independent multiply-add streams, compiled like the kernels (no fastmath: separate
-    vmulpd and vaddpd, i.e. at best 16 flops/cycle on Zen 4). With all threads busy it shows
-    whether the cores really have their own floating-point units (on a VM whose vCPUs share a
-    physical core, each thread gets half).
+    64 independent multiply-add streams, compiled like the kernels: separate vmulpd and vaddpd
+    (at best 16 flops/cycle on Zen 4), or with ``fused`` one FMA each (the real FMA peak,
+    which on Intel AVX-512 parts runs at a lower clock than scalar code). With all threads
+    busy it shows whether the cores really have their own floating-point units (on a VM whose
+    vCPUs share a physical core, each thread gets half).
     """
     import numba
 
-    fn = numba.njit(cache=False, nogil=True)(_mul_add_streams)
+    fn = numba.njit(cache=False, nogil=True)(_fma_streams if fused else _mul_add_streams)
     fn(10, 1e-9, np.zeros(64))
     n = 200_000
     t = time.perf_counter()
@@ -497,6 +507,7 @@ def run_bench(imu=None, cases: int = 256, seconds_budget: float = 40.0, *, numpy
     clock, lat = measure_clock_ghz(info["vendor"])
     fp1 = measure_fp_throughput(1)
     fp_all = measure_fp_throughput(cores) if cores > 1 else fp1
+    fma1 = measure_fp_throughput(1, fused=True)
     imu = synthetic_imu() if imu is None else imu
     n = imu.time.size
     steps = n - 1
@@ -560,6 +571,8 @@ def run_bench(imu=None, cases: int = 256, seconds_budget: float = 40.0, *, numpy
         "peak_gflops_per_core": peak,
         "measured_mul_add_gflops_1_thread": fp1,
         "measured_mul_add_gflops_per_thread_all_cores": fp_all,
+        "measured_fma_gflops_1_thread": fma1,
+        "measured_fma_peak_fraction": gflops1 / fma1,
         "flops_per_step": fl["flops"],
         "flops_per_step_as_written": fl["flops_as_written"],
         "flop_breakdown": {k: fl[k] for k in ("mul", "add", "sub", "div", "sqrt")},
@@ -595,13 +608,15 @@ def format_bench(d: dict) -> str:
         f"clock         {d['clock_ghz']:.2f} GHz ({d['clock_source']}; lscpu max MHz: {d['max_mhz_lscpu']})",
         f"peak          {d['peak_gflops_per_core']:.1f} GFLOP/s per core ({d['fma_flops_per_cycle']} flops/cycle); "
         f"measured mul+add streams: {d['measured_mul_add_gflops_1_thread']:.1f} GFLOP/s on 1 thread, "
-        f"{d['measured_mul_add_gflops_per_thread_all_cores']:.1f} per thread with {d['cores']} busy",
+        f"{d['measured_mul_add_gflops_per_thread_all_cores']:.1f} per thread with {d['cores']} busy; "
+        f"FMA streams: {d['measured_fma_gflops_1_thread']:.1f} GFLOP/s on 1 thread",
         f"flops/step    {d['flops_per_step']} (mul {fb['mul']}, add {fb['add']}, sub {fb['sub']}, "
         f"div {fb['div']}, sqrt {fb['sqrt']}; {d['flops_per_step_as_written']} as written, before "
         "common subexpressions)",
         f"workload      {d['cases']} cases x {d['steps']} steps per call",
         f"kernel        {d['ns_per_case_step']:.2f} ns per case-step on 1 core "
-        f"({d['gflops_per_core']:.1f} GFLOP/s, {100 * d['fma_peak_fraction']:.0f} % of FMA peak)",
+        f"({d['gflops_per_core']:.1f} GFLOP/s, {100 * d['fma_peak_fraction']:.0f} % of FMA peak, "
+        f"{100 * d['measured_fma_peak_fraction']:.0f} % of the measured FMA streams)",
         f"all cores     {d['ns_per_case_step_all_cores']:.2f} ns per case-step per core "
         f"({100 * d['fma_peak_fraction_all_cores']:.0f} % of peak), {d['cases_per_s']:.0f} cases/s "
         f"for the {ARC_STEPS}-step arc",

@@ -25,6 +25,7 @@ matrix-vector product and one add give the corrected sample in vehicle axes.
 import numpy as np
 
 from instar_dask.core._jit import njit
+from instar_dask.core.fastmath import fma
 
 N_IMU_PARAMS = 15
 N_IMU_COEFS = 24
@@ -87,19 +88,22 @@ def corrupt_imu(params, a_true, w_true):
 
 @njit(forceinline=True)
 def apply_coefficients(c, ax, ay, az, wx, wy, wz):
-    """Corrected (a, w) in vehicle axes from one measured sample; ``c`` is a 24-tuple or array."""
-    a1 = c[0] * ax + c[1] * ay + c[2] * az + c[9]
-    a2 = c[3] * ax + c[4] * ay + c[5] * az + c[10]
-    a3 = c[6] * ax + c[7] * ay + c[8] * az + c[11]
-    w1 = c[12] * wx + c[13] * wy + c[14] * wz + c[21]
-    w2 = c[15] * wx + c[16] * wy + c[17] * wz + c[22]
-    w3 = c[18] * wx + c[19] * wy + c[20] * wz + c[23]
+    """Corrected (a, w) in vehicle axes from one measured sample; ``c`` is a 24-tuple or array.
+
+    Each row is M x + b as three fused multiply-adds (:func:`~instar_dask.core.fastmath.fma`).
+    """
+    a1 = fma(c[0], ax, fma(c[1], ay, fma(c[2], az, c[9])))
+    a2 = fma(c[3], ax, fma(c[4], ay, fma(c[5], az, c[10])))
+    a3 = fma(c[6], ax, fma(c[7], ay, fma(c[8], az, c[11])))
+    w1 = fma(c[12], wx, fma(c[13], wy, fma(c[14], wz, c[21])))
+    w2 = fma(c[15], wx, fma(c[16], wy, fma(c[17], wz, c[22])))
+    w3 = fma(c[18], wx, fma(c[19], wy, fma(c[20], wz, c[23])))
     return a1, a2, a3, w1, w2, w3
 
 
 @njit(forceinline=True)
 def apply_gyro_matrix(c, x, y, z):
     """M_w x (no bias), for rate derivatives: d/dt (M_w w + b_w) = M_w dw/dt."""
-    return (c[12] * x + c[13] * y + c[14] * z,
-            c[15] * x + c[16] * y + c[17] * z,
-            c[18] * x + c[19] * y + c[20] * z)
+    return (fma(c[12], x, fma(c[13], y, c[14] * z)),
+            fma(c[15], x, fma(c[16], y, c[17] * z)),
+            fma(c[18], x, fma(c[19], y, c[20] * z)))

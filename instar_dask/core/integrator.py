@@ -27,6 +27,7 @@ Coefficient vectors (float64, length 13):
 import numpy as np
 
 from instar_dask.core._jit import njit
+from instar_dask.core.fastmath import fma
 
 N_COEFS = 13
 MSL_HAMMING = (-0.5, 0.5, -0.5, 0.5)  # (A1, A2, a1, a2) of the dissertation's MSL runs
@@ -77,18 +78,21 @@ def predict(S, y0, y1, y2, f0, f1, f2):
     Evaluated as y0 + [A1 (y1 - y0) + A2 (y2 - y0)] + h (B0 f0 + B1 f1 + B2 f2), which is the
     formula with A0 = 1 - A1 - A2 exactly; the differences of neighbouring states are small and
     exact, so fewer roundings fall on the large state values (and it needs 20 multiplications
-    fewer per navigation step than A0 y0 + A1 y1 + A2 y2).
+    fewer per navigation step than A0 y0 + A1 y1 + A2 y2). Products are fused into the sums
+    (:func:`~instar_dask.core.fastmath.fma`).
     """
-    return y0 + (S[1] * (y1 - y0) + S[2] * (y2 - y0)) + (S[3] * f0 + S[4] * f1 + S[5] * f2)
+    return (y0 + fma(S[1], y1 - y0, S[2] * (y2 - y0))) + fma(S[3], f0, fma(S[4], f1, S[5] * f2))
 
 
 @njit(forceinline=True)
 def correct(S, y0, y1, y2, fs, f0, f1, f2):
     """One component of the corrector with scaled coefficients ``S``; ``fs`` = f*_{k+1}.
 
-    Evaluated as y0 + [a1 (y1 - y0) + a2 (y2 - y0)] + (h/24)(b_-1 fs + b0 f0 + b1 f1 + b2 f2).
+    Evaluated as y0 + [a1 (y1 - y0) + a2 (y2 - y0)] + (h/24)(b_-1 fs + b0 f0 + b1 f1 + b2 f2),
+    products fused into the sums like :func:`predict`.
     """
-    return y0 + (S[7] * (y1 - y0) + S[8] * (y2 - y0)) + (S[9] * fs + S[10] * f0 + S[11] * f1 + S[12] * f2)
+    return ((y0 + fma(S[7], y1 - y0, S[8] * (y2 - y0)))
+            + fma(S[9], fs, fma(S[10], f0, fma(S[11], f1, S[12] * f2))))
 
 
 def _py(fn):

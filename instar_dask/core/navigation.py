@@ -39,8 +39,9 @@ Two kernels compute the same thing:
 * a batched kernel over AoSoA blocks of ``LANES`` = 16 cases (every per-case value of a block
   contiguous), time outside, lanes inside, the P-E-C-E step inlined into the lane loop, the
   time loop unrolled x3 so that ring-buffer slots are constants. Both call the same inlined
-  scalar step functions and no fastmath is used, so every case of a block equals the
-  one-case kernel bit for bit, whatever the block size or padding. The atmosphere update runs
+  scalar step functions and no fastmath is used (products are fused into sums explicitly,
+  :func:`~instar_dask.core.fastmath.fma`, never by the compiler), so every case of a block
+  equals the one-case kernel bit for bit, whatever the block size, padding or vector width. The atmosphere update runs
   over the lanes of a group in passes (:func:`_blk_atm`): the Mach iterations of all lanes
   side by side, each in its C_A table cell, with the same expressions as ``atm_step``.
 
@@ -80,7 +81,7 @@ from instar_dask.core.atmosphere import (
     sigma_ca_slope,
     total_angle,
 )
-from instar_dask.core.fastmath import sin_moderate
+from instar_dask.core.fastmath import fma, sin_moderate
 from instar_dask.core.frames import wrap_pi
 from instar_dask.core.imu import N_IMU_COEFS, apply_coefficients, apply_gyro_matrix
 from instar_dask.core.integrator import N_COEFS, correct, predict, scaled_coefficients
@@ -154,14 +155,14 @@ def _st(typingctx, arr, idx, val):
 @njit(forceinline=True)
 def _grav(rx, ry, rz):
     """J2 gravity (4.7) at r, with one division (the square root runs beside it)."""
-    r2 = rx * rx + ry * ry + rz * rz
+    r2 = fma(rx, rx, fma(ry, ry, rz * rz))
     ir2 = 1.0 / r2
     ir = math.sqrt(r2) * ir2  # 1/r
     nmu = NEG_MU * ir2 * ir
     k = K_J2 * ir2
     zz = 5.0 * rz * rz * ir2
-    f1 = 1.0 + k * (1.0 - zz)
-    f3 = f1 + 2.0 * k
+    f1 = fma(k, 1.0 - zz, 1.0)
+    f3 = fma(2.0, k, f1)
     gxy = nmu * f1
     return gxy * rx, gxy * ry, nmu * f3 * rz
 
@@ -169,18 +170,18 @@ def _grav(rx, ry, rz):
 @njit(forceinline=True)
 def _rotq(q1, q2, q3, q4, ax, ay, az, hx, hy, hz):
     """(A(q)^T a, Omega(w) q / 2) with h = w / 2: the attitude-dependent part of dy/dt."""
-    ee = q1 * q1 + q2 * q2 + q3 * q3
-    s = q4 * q4 - ee
-    ea2 = 2.0 * (q1 * ax + q2 * ay + q3 * az)
+    ee = fma(q1, q1, fma(q2, q2, q3 * q3))
+    s = fma(q4, q4, -ee)
+    ea2 = 2.0 * fma(q1, ax, fma(q2, ay, q3 * az))
     q42 = 2.0 * q4
     # A^T a = (q4^2 - e.e) a + 2 (e.a) e + 2 q4 (e x a)
-    fx = s * ax + ea2 * q1 + q42 * (q2 * az - q3 * ay)
-    fy = s * ay + ea2 * q2 + q42 * (q3 * ax - q1 * az)
-    fz = s * az + ea2 * q3 + q42 * (q1 * ay - q2 * ax)
-    dq1 = hz * q2 - hy * q3 + hx * q4
-    dq2 = hx * q3 + hy * q4 - hz * q1
-    dq3 = hy * q1 - hx * q2 + hz * q4
-    dq4 = -(hx * q1 + hy * q2 + hz * q3)
+    fx = fma(s, ax, fma(ea2, q1, q42 * fma(q2, az, -(q3 * ay))))
+    fy = fma(s, ay, fma(ea2, q2, q42 * fma(q3, ax, -(q1 * az))))
+    fz = fma(s, az, fma(ea2, q3, q42 * fma(q1, ay, -(q2 * ax))))
+    dq1 = fma(hz, q2, fma(-hy, q3, hx * q4))
+    dq2 = fma(hx, q3, fma(hy, q4, -(hz * q1)))
+    dq3 = fma(hy, q1, fma(-hx, q2, hz * q4))
+    dq4 = -fma(hx, q1, fma(hy, q2, hz * q3))
     return fx, fy, fz, dq1, dq2, dq3, dq4
 
 
@@ -242,7 +243,7 @@ def _pece(S, c, y0, y1, y2, f0, f1, f2, im, lev, LEVER):
     cq3 = correct(S, y0[8], y1[8], y2[8], d[5], f0[5], f1[5], f2[5])
     cq4 = correct(S, y0[9], y1[9], y2[9], d[6], f0[6], f1[6], f2[6])
     e = _rotq(cq1, cq2, cq3, cq4, ax, ay, az, hx, hy, hz)
-    inv = 1.0 / math.sqrt(cq1 * cq1 + cq2 * cq2 + cq3 * cq3 + cq4 * cq4)
+    inv = 1.0 / math.sqrt(fma(cq1, cq1, fma(cq2, cq2, fma(cq3, cq3, cq4 * cq4))))
     return (crx, cry, crz, cvx, cvy, cvz, cq1 * inv, cq2 * inv, cq3 * inv, cq4 * inv,
             e[0] + gcx, e[1] + gcy, e[2] + gcz, e[3], e[4], e[5], e[6])
 

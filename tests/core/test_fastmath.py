@@ -1,11 +1,41 @@
-"""The polynomial inverse tangent and sine of the hot loops against libm."""
+"""The fused multiply-add against exact rational arithmetic; the polynomial inverse tangent
+and sine of the hot loops against libm."""
 
 import math
+from fractions import Fraction
 
 import numpy as np
 from numba import njit
 
-from instar_dask.core.fastmath import atan2_upper, atan_nonneg, sin_moderate
+from instar_dask.core.fastmath import atan2_upper, atan_nonneg, fma, sin_moderate
+
+
+@njit
+def _fma_loop(a, b, c):
+    out = np.empty(a.size)
+    for i in range(a.size):  # a loop LLVM vectorises: the vector instruction is checked too
+        out[i] = fma(a[i], b[i], c[i])
+    return out
+
+
+@njit
+def _fma_one(a, b, c):
+    return fma(a, b, c)
+
+
+def test_fma_rounds_once_in_compiled_code():
+    eps = 2.0 ** -30
+    # (1 + e)(1 - e) = 1 - e^2 rounds to 1 before the add; fused, the -e^2 survives
+    assert _fma_one(1.0 + eps, 1.0 - eps, -1.0) == -(eps * eps)
+    assert (1.0 + eps) * (1.0 - eps) - 1.0 == 0.0 and fma(1.0 + eps, 1.0 - eps, -1.0) == 0.0  # Python: 2 roundings
+    rng = np.random.default_rng(7)
+    a, b = rng.normal(size=(2, 4000)) * 10.0 ** rng.uniform(-8, 8, (2, 4000))
+    c = -a * b * (1.0 + rng.normal(0.0, 1e-9, 4000))  # cancellation: the product's low bits matter
+    exact = np.array([float(Fraction(x) * Fraction(y) + Fraction(z)) for x, y, z in zip(a, b, c, strict=True)])
+    got = _fma_loop(a, b, c)
+    assert np.array_equal(got, exact)
+    assert np.array_equal(np.array([_fma_one(x, y, z) for x, y, z in zip(a[:200], b[:200], c[:200], strict=True)]), exact[:200])
+    assert np.mean(a * b + c != exact) > 0.3  # the unfused form is often off in these cases
 
 
 @njit

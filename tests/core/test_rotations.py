@@ -44,9 +44,11 @@ def test_euler321_matches_scipy_and_round_trips(phi, theta, psi):
     A = rot.euler321_to_dcm(phi, theta, psi)
     R = Rotation.from_euler("ZYX", [psi, theta, phi]).as_matrix()
     np.testing.assert_allclose(A, R.T, atol=1e-12)
-    np.testing.assert_allclose(rot.dcm_to_euler321(A), [phi, theta, psi], atol=1e-12)
+    # angles compared modulo 2 pi: psi = pi may come back as -pi, the same attitude
+    wrapped = lambda got: np.angle(np.exp(1j * (np.asarray(got) - [phi, theta, psi])))  # noqa: E731
+    np.testing.assert_allclose(wrapped(rot.dcm_to_euler321(A)), 0.0, atol=1e-12)
     q = rot.euler321_to_quat(phi, theta, psi)
-    np.testing.assert_allclose(rot.quat_to_euler321(q), [phi, theta, psi], atol=1e-12)
+    np.testing.assert_allclose(wrapped(rot.quat_to_euler321(q)), 0.0, atol=1e-12)
 
 
 @settings(max_examples=100, deadline=None)
