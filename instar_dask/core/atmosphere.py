@@ -218,6 +218,36 @@ def total_angle(q1, q2, q3, q4, vx, vy, vz, cb):
 
 
 @njit(forceinline=True)
+def atm_prelude(t, h, rmag, V, a_x, first, P_prev, rho_prev, g_prev, h_prev, M_prev, M_prev2, P0,
+                m, eps, amp, freq, phase, L, cfg):
+    """Steps 1-4 of one sample, without branches (a loop of it over cases runs as vector code:
+    the batched kernel's flow pass calls it too). ``m`` is the mass [kg].
+
+    Returns (g [m s-2], P [Pa] (hydrostatic from the last sample, or P0 when ``first``), the
+    Mach guess (the last two samples' Machs extrapolated, else the last one, else V at
+    T_guess), the Pinier factor disp (C~_A = C_A (1 + sigma(M) disp)), dispersed (bool),
+    nd = rho C_A [kg m-3] and v_gp = V / sqrt(gamma P) (G(M) = v_gp sqrt(rho); NaN if P <= 0)).
+    """
+    g = MU / (rmag * rmag)
+    P_int = P_prev - rho_prev * g_prev * (h - h_prev)
+    P = P0 if first else P_int
+    gam = cfg[CFG_GAMMA]
+    dispersed = eps != 0.0 or amp != 0.0
+    sn = sin_moderate(TWO_PI * freq * t + phase)
+    g_t = amp * sn if dispersed else 0.0
+    num = -2.0 * m * a_x
+    den = V * V * cfg[CFG_AREA]
+    M = 2.0 * M_prev - M_prev2 if (M_prev2 > 0.0 and M_prev2 < math.inf) else M_prev
+    M_t = V / math.sqrt(gam * cfg[CFG_GAS_CONSTANT] / cfg[CFG_MOLAR_MASS] * cfg[CFG_T_GUESS])
+    M = M if (M > 0.0 and M < math.inf) else M_t
+    disp = eps * L + (1.0 - abs(eps) * L) * g_t
+    nd = num / den
+    sq = math.sqrt(abs(gam * P))
+    v_gp = V / sq if P > 0.0 else math.nan
+    return g, P, M, disp, dispersed, nd, v_gp
+
+
+@njit(forceinline=True)
 def mach_iteration(M, nd, v_gp, P, disp, dispersed, j, wy, fy, i_prev, cfg, ca_mach, ca_table):
     """Step 5: the fixed point rho <-> Mach at one sample from the guess M, rho = nd / C~_A(M),
     G(M) = v_gp sqrt(rho), in the alpha_T cell (j, wy, fy) of the C_A table, the Mach cell
@@ -273,26 +303,10 @@ def atm_step(t, h, rmag, V, alpha_t, a_x, first, P_prev, rho_prev, g_prev, h_pre
     hydrostatic integration at P0. The first Mach guess extrapolates the last two samples'
     Machs linearly (``M_prev2`` NaN: the last one).
     """
-    g = MU / (rmag * rmag)
-    if first:
-        P = P0
-    else:
-        P = P_prev - rho_prev * g_prev * (h - h_prev)
-    m = mass_at(t, mass_t, mass_kg) + dmass
-    gam = cfg[CFG_GAMMA]
-    dispersed = eps != 0.0 or amp != 0.0
-    g_t = amp * sin_moderate(TWO_PI * freq * t + phase) if dispersed else 0.0
-    num = -2.0 * m * a_x
-    den = V * V * cfg[CFG_AREA]
-    M = M_prev
-    if M_prev2 > 0.0 and M_prev2 < math.inf:
-        M = 2.0 * M_prev - M_prev2
-    if not (M > 0.0 and M < math.inf):
-        M = V / math.sqrt(gam * cfg[CFG_GAS_CONSTANT] / cfg[CFG_MOLAR_MASS] * cfg[CFG_T_GUESS])
+    g, P, M, disp, dispersed, nd, v_gp = atm_prelude(
+        t, h, rmag, V, a_x, first, P_prev, rho_prev, g_prev, h_prev, M_prev, M_prev2, P0,
+        mass_at(t, mass_t, mass_kg) + dmass, eps, amp, freq, phase, L, cfg)
     j, wy, fy = locate_from(ca_alpha, alpha_t, j_prev)  # alpha_T is fixed during the iteration
-    disp = eps * L + (1.0 - abs(eps) * L) * g_t  # Pinier factor: C~_A = C_A (1 + sigma(M) disp)
-    nd = num / den  # rho = nd / C_A
-    v_gp = V / math.sqrt(gam * P) if P > 0.0 else math.nan  # G(M) = v_gp sqrt(rho)
     rho, M, ca, converged, invalid, oot, i = mach_iteration(M, nd, v_gp, P, disp, dispersed, j, wy,
                                                             fy, i_prev, cfg, ca_mach, ca_table)
     T = P * cfg[CFG_MOLAR_MASS] / (rho * cfg[CFG_GAS_CONSTANT])

@@ -63,17 +63,13 @@ from instar_dask.core.atmosphere import (
     ATM_QUANTITIES,
     ATM_STATUS_NAMES,
     ATM_UNITS,
-    CFG_AREA,
-    CFG_GAMMA,
     CFG_GAS_CONSTANT,
     CFG_MAX_ITER,
     CFG_MOLAR_MASS,
-    CFG_T_GUESS,
     CFG_TOL,
-    MU,
     N_ATM_PARAMS,
     N_CFG,
-    TWO_PI,
+    atm_prelude,
     atm_step,
     flow_angles,
     mach_iteration,
@@ -81,7 +77,7 @@ from instar_dask.core.atmosphere import (
     sigma_ca_slope,
     total_angle,
 )
-from instar_dask.core.fastmath import fma, sin_moderate
+from instar_dask.core.fastmath import fma
 from instar_dask.core.frames import wrap_pi
 from instar_dask.core.imu import N_IMU_COEFS, apply_coefficients, apply_gyro_matrix
 from instar_dask.core.integrator import N_COEFS, correct, predict, scaled_coefficients
@@ -644,7 +640,7 @@ def _blk_rk4(W, b0, b1, src, dst, h, im0, im1, lev, lever_on):
 
 # --- the atmosphere of a group of blocks at one node, in passes over the lanes ----------------
 # Per lane the result is _atm_lane's, bit for bit. Pass 1 evaluates the flow and everything
-# atm_step does before its Mach iteration, with the same expressions (vector code but for the
+# atm_step does before its Mach iteration (its own branch-free prelude, vector code but for the
 # table lookups); pass 2 iterates all lanes side by side in each lane's C_A cell of the previous
 # node, for as long as the iterate stays where atm_step's cell walk would return that same cell
 # and weight (inside it, or clamped beyond an end cell of the table); pass 3 runs atm_step's
@@ -663,12 +659,11 @@ ATM_ACTIVE, ATM_CONVERGED, ATM_INVALID, ATM_FALLBACK = 0.0, 1.0, 2.0, 3.0  # XS_
 
 @njit(forceinline=True)
 def _atm_flow(W, X, b0, b1, cur, t, first, im, mb, lev, LEVER, cb, cfg):
-    """Pass 1a (vector code): a_x, h, g, |V|, alpha_T, P, rho C_A (nd), V / sqrt(gamma P),
-    the C_A dispersion factor and the Mach guess, as atm_step computes them."""
+    """Pass 1a (vector code): a_x, h, g, |V|, alpha_T, and atm_step's own prelude
+    (``atmosphere.atm_prelude``: P, rho C_A (nd), V / sqrt(gamma P), the C_A dispersion
+    factor and the Mach guess)."""
     V = LANES
     NG = GROUP_LANES
-    gam = cfg[CFG_GAMMA]
-    area = cfg[CFG_AREA]
     yr = Y_ROW[cur]
     for b in range(b0, b1):
         for l in range(V):
@@ -679,30 +674,17 @@ def _atm_flow(W, X, b0, b1, cur, t, first, im, mb, lev, LEVER, cb, cfg):
             a_x, rmag, h, alpha_t, vm = _flow(y, c, im, lev, LEVER, cb)
             a = o + A_ROW * V
             p = o + P_ROW * V
-            g = MU / (rmag * rmag)
-            P_int = _ld(W, a) - _ld(W, a + V) * _ld(W, a + 2 * V) * (h - _ld(W, a + 3 * V))
-            P0 = _ld(W, p)
-            P = P0 if first else P_int
-            m = mb + _ld(W, p + V)
-            eps, amp, freq, phase, L = (_ld(W, p + 2 * V), _ld(W, p + 3 * V), _ld(W, p + 4 * V),
-                                        _ld(W, p + 5 * V), _ld(W, p + 6 * V))
-            dispersed = eps != 0.0 or amp != 0.0
-            sn = sin_moderate(TWO_PI * freq * t + phase)
-            g_t = amp * sn if dispersed else 0.0
-            num = -2.0 * m * a_x
-            den = vm * vm * area
-            M_prev = _ld(W, a + 4 * V)
-            M_prev2 = _ld(W, a + 8 * V)
-            M = 2.0 * M_prev - M_prev2 if (M_prev2 > 0.0 and M_prev2 < math.inf) else M_prev
-            M_t = vm / math.sqrt(gam * cfg[CFG_GAS_CONSTANT] / cfg[CFG_MOLAR_MASS] * cfg[CFG_T_GUESS])
-            M = M if (M > 0.0 and M < math.inf) else M_t
-            sq = math.sqrt(abs(gam * P))
+            g, P, M, disp, dispersed, nd, v_gp = atm_prelude(
+                t, h, rmag, vm, a_x, first, _ld(W, a), _ld(W, a + V), _ld(W, a + 2 * V),
+                _ld(W, a + 3 * V), _ld(W, a + 4 * V), _ld(W, a + 8 * V), _ld(W, p), mb + _ld(W, p + V),
+                _ld(W, p + 2 * V), _ld(W, p + 3 * V), _ld(W, p + 4 * V), _ld(W, p + 5 * V),
+                _ld(W, p + 6 * V), cfg)
             _st(X, XS_M * NG + s, M)
             _st(X, XS_M0 * NG + s, M)
-            _st(X, XS_ND * NG + s, num / den)
-            _st(X, XS_VGP * NG + s, vm / sq if P > 0.0 else math.nan)
+            _st(X, XS_ND * NG + s, nd)
+            _st(X, XS_VGP * NG + s, v_gp)
             _st(X, XS_P * NG + s, P)
-            _st(X, XS_DISP * NG + s, eps * L + (1.0 - abs(eps) * L) * g_t)
+            _st(X, XS_DISP * NG + s, disp)
             _st(X, XS_DISPERSED * NG + s, 1.0 if dispersed else 0.0)
             _st(X, XS_V * NG + s, vm)
             _st(X, XS_G * NG + s, g)
@@ -748,7 +730,7 @@ def _atm_cells(W, X, b0, b1, ca_mach, ca_alpha, ca_table):
 @njit(forceinline=True)
 def _atm_iterate(X, n, cfg):
     """Pass 2 (vector code): atm_step's Mach iteration for lanes [0, n) in their cells; a lane
-    whose iterate leaves its cell stops as ATM_FALLBACK. Returns the iterations run."""
+    whose iterate leaves its cell stops as ATM_FALLBACK."""
     NG = GROUP_LANES
     tol = cfg[CFG_TOL]
     max_iter = int(cfg[CFG_MAX_ITER])
@@ -800,7 +782,6 @@ def _atm_iterate(X, n, cfg):
             n_active += 1 if (upd and ok and not conv) else 0
         if n_active == 0:
             break
-    return it
 
 
 @njit(forceinline=True)
