@@ -14,6 +14,7 @@ import numba
 JIT_OPTIONS = {"cache": True, "nogil": True, "error_model": "numpy", "fastmath": False}
 
 VECTOR_BITS_ENV = "INSTAR_DASK_VECTOR_BITS"
+_WIDE_MARK = ",-prefer-256-bit"  # ends every NUMBA_CPU_FEATURES value this module sets
 
 
 def allow_512_bit_vectors() -> bool:
@@ -21,35 +22,43 @@ def allow_512_bit_vectors() -> bool:
 
     LLVM tunes Intel AVX-512 server cores (skylake-avx512 and later) to prefer 256-bit
     vectors, so the batched kernels' lane loops get ymm code. On the 2-core Xeon Skylake-SP
-    VM the navigation kernel ran 31-33 ns per case-step with zmm code against 55-63 ns with
+    VM the navigation kernel ran 31-41 ns per case-step with zmm code against 47-63 ns with
     the default (back to back, one core). The same operations run in the same order on each
     lane whatever the width, so results are bit for bit the same.
 
-    Done through ``NUMBA_CPU_FEATURES`` (host features + ``-prefer-256-bit``), exported so
-    that worker processes started from here compile the same code. Nothing changes when the
-    user set ``NUMBA_CPU_NAME`` or ``NUMBA_CPU_FEATURES``, when the CPU has no AVX-512, or
-    with ``INSTAR_DASK_VECTOR_BITS=256``. It takes effect only if numba has compiled nothing
-    in this process yet (numba fixes its target machine at the first compilation).
+    Done through ``NUMBA_CPU_FEATURES`` (this host's features + ``-prefer-256-bit``),
+    exported so that worker processes compile the same code. A value of ours inherited from
+    another host (a batch job started with the submitting shell's environment) is derived
+    again from this host's CPU. Nothing changes when the user set ``NUMBA_CPU_NAME`` or their
+    own ``NUMBA_CPU_FEATURES``; without AVX-512 or with ``INSTAR_DASK_VECTOR_BITS=256``
+    LLVM's choice stands. It takes effect only if numba has compiled nothing in this process
+    yet (numba fixes its target machine at the first compilation).
     """
     bits = os.environ.get(VECTOR_BITS_ENV, "512").strip()
     if bits not in ("256", "512"):
         raise ValueError(f"{VECTOR_BITS_ENV}={bits!r}: expected 512 (the default) or 256 (LLVM's "
                          f"own choice on Intel AVX-512 CPUs); unset it or set one of those")
-    if bits == "256":
-        return False
-    if "NUMBA_CPU_FEATURES" in os.environ or "NUMBA_CPU_NAME" in os.environ:
-        return "-prefer-256-bit" in os.environ.get("NUMBA_CPU_FEATURES", "")
-    import llvmlite.binding as llb
+    inherited = os.environ.get("NUMBA_CPU_FEATURES")
+    ours = inherited is not None and inherited.endswith(_WIDE_MARK)
+    if "NUMBA_CPU_NAME" in os.environ or (inherited is not None and not ours):
+        return ours  # the user's own target
+    wanted = None
+    if bits == "512":
+        import llvmlite.binding as llb
 
-    try:
-        features = llb.get_host_cpu_features()
-    except RuntimeError:  # not every platform reports features
-        return False
-    if not features.get("avx512f", False):
-        return False
-    os.environ["NUMBA_CPU_FEATURES"] = features.flatten() + ",-prefer-256-bit"
-    numba.core.config.reload_config()
-    return True
+        try:
+            features = llb.get_host_cpu_features()
+        except RuntimeError:  # not every platform reports features
+            features = {}
+        if features.get("avx512f", False):
+            wanted = features.flatten() + _WIDE_MARK
+    if wanted != inherited:
+        if wanted is None:
+            del os.environ["NUMBA_CPU_FEATURES"]
+        else:
+            os.environ["NUMBA_CPU_FEATURES"] = wanted
+        numba.core.config.reload_config()
+    return wanted is not None
 
 
 WIDE_VECTORS = allow_512_bit_vectors()  # True: kernels compiled with 512-bit vectors

@@ -41,9 +41,10 @@ Two kernels compute the same thing:
   time loop unrolled x3 so that ring-buffer slots are constants. Both call the same inlined
   scalar step functions and no fastmath is used (products are fused into sums explicitly,
   :func:`~instar_dask.core.fastmath.fma`, never by the compiler), so every case of a block
-  equals the one-case kernel bit for bit, whatever the block size, padding or vector width. The atmosphere update runs
-  over the lanes of a group in passes (:func:`_blk_atm`): the Mach iterations of all lanes
-  side by side, each in its C_A table cell, with the same expressions as ``atm_step``.
+  equals the one-case kernel bit for bit, whatever the block size, padding or vector width.
+  The atmosphere update runs over the lanes of a group in passes (:func:`_blk_atm`): the
+  Mach iterations of all lanes side by side, each in its C_A table cell, with the same
+  expressions as ``atm_step``.
 
 Outputs at selected nodes (``NAV_QUANTITIES`` then, with an atmosphere window,
 ``ATM_QUANTITIES``; NaN outside the window), the final state, and per-case status counts

@@ -47,10 +47,11 @@ def _many(y, x):
 
 
 @njit
-def _atan(x):
+def _map(f, x):
+    """f (a jitted function of one float) over x, compiled as the kernels' loops are."""
     out = np.empty(x.size)
     for i in range(x.size):
-        out[i] = atan_nonneg(x[i])
+        out[i] = f(x[i])
     return out
 
 
@@ -65,7 +66,7 @@ def test_matches_libm_atan2_to_a_few_ulp_over_the_upper_half_plane():
     # every reduction branch, near its boundaries, and the limits
     t = np.concatenate([np.linspace(0, 3, 30001), [0.66, np.nextafter(0.66, 1), 2.41421356237309504880,
                                                    1e3, 1e300, np.inf]])
-    np.testing.assert_allclose(_atan(t), np.arctan(t), rtol=3e-16, atol=0)
+    np.testing.assert_allclose(_map(atan_nonneg, t), np.arctan(t), rtol=3e-16, atol=0)
 
 
 def test_axes_and_nan():
@@ -75,20 +76,13 @@ def test_axes_and_nan():
     assert np.isnan(got[4]) and np.isnan(got[5])
 
 
-@njit
-def _sin(x):
-    out = np.empty(x.size)
-    for i in range(x.size):
-        out[i] = sin_moderate(x[i])
-    return out
-
 
 def test_sine_matches_libm_to_an_ulp_of_one_below_a_million_radians():
     rng = np.random.default_rng(5)
     x = np.concatenate([np.linspace(-40.0, 40.0, 400_001), rng.uniform(-1e6, 1e6, 100_000),
                         np.arange(-64, 65) * (math.pi / 4), [0.0, -0.0, 1e-300, 5e-324]])
-    got = _sin(x)
+    got = _map(sin_moderate, x)
     assert np.max(np.abs(got - np.sin(x))) <= 2.3e-16  # |sin| <= 1: an ulp of 1 at most
     tiny = np.abs(x) < 1e-3
     np.testing.assert_allclose(got[tiny], np.sin(x[tiny]), rtol=2.3e-16, atol=0)
-    assert np.all(np.isnan(_sin(np.array([1e6, -2e7, np.inf, np.nan]))))
+    assert np.all(np.isnan(_map(sin_moderate, np.array([1e6, -2e7, np.inf, np.nan]))))

@@ -32,6 +32,18 @@ def test_wide_vectors_follow_the_cpu():
         assert features.strip() == ""
 
 
+def test_a_setting_of_ours_from_another_host_is_derived_again():
+    foreign = "+64bit,+sse2,+avx512f,-prefer-256-bit"  # what another machine's run exported
+    r = _probe(NUMBA_CPU_FEATURES=foreign)
+    assert r.returncode == 0, r.stderr
+    wide, features = r.stdout.split(" ", 1)
+    assert wide == str(HAS_AVX512) and features.strip() != foreign
+    assert features.strip() == (llb.get_host_cpu_features().flatten() + ",-prefer-256-bit" if HAS_AVX512 else "")
+    r = _probe(NUMBA_CPU_FEATURES=foreign, INSTAR_DASK_VECTOR_BITS="256")
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "False"
+
+
 def test_user_settings_win():
     r = _probe(INSTAR_DASK_VECTOR_BITS="256")
     assert r.returncode == 0, r.stderr
@@ -39,6 +51,9 @@ def test_user_settings_win():
     r = _probe(NUMBA_CPU_NAME="haswell")
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == "False"
+    r = _probe(NUMBA_CPU_FEATURES="+avx2,+fma")
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "False +avx2,+fma"
 
 
 @pytest.mark.parametrize("value", ["128", "wide"])
