@@ -6,7 +6,10 @@ Pa, Pa) and global parameters z = [a_1..7, b_1..7, c_1..7] (Pa, 1, 1/Pa):
     P_i  = q Cp_i(M, alpha, beta) + P_inf                 (the "CFD" pressure)
     P~_i = a_i + b_i P_i + c_i P_i^2                       (what the transducer reports)
 
-Cp_i from the per-port tables by ``core.aero.interp3_ports`` (trilinear, clamped, flagged).
+Cp_i from the per-port tables, trilinear, clamped and flagged, bit for bit
+``core.aero.interp3_ports``; the solver reads them port-major (:func:`port_major`: the 7
+ports of a table node side by side), one cell search per evaluation started from the last
+cell, no array views in the inner loop (numba would reference-count each one).
 Mach is ``M = sqrt(2 q / (gamma P_inf))`` at every inner iteration (``MACH_FROM_PRESSURE``) or
 the supplied M(t) (``MACH_SUPPLIED``, e.g. INSTAR V / a(T)) [choice, method.md §8].
 
@@ -68,7 +71,7 @@ import math
 import numpy as np
 
 from instar_dask.core._jit import njit
-from instar_dask.core.aero import interp2, interp3_ports, locate
+from instar_dask.core.aero import _lerp, interp2, locate_from
 
 N_PORT = 7
 N_LOCAL = 4
@@ -100,6 +103,7 @@ CONSIDER_CONDITIONAL = 1
  CFG_CONSIDER, CFG_ANDERSON) = range(8)
 N_CFG = 8
 
+PORT_LANES = 8  # ports side by side in the Cp lookup (one 512-bit vector of float64)
 PIVOT_MIN = 1e-14  # smallest Cholesky pivot of a unit-diagonal (Jacobi-scaled) matrix
 ANDERSON_PIVOT_MIN = 1e-10  # the same for the Anderson Gram matrix (drop near-dependent columns)
 ANDERSON_RESTART = 2.0  # restart the history when the scaled residual grows by this factor
@@ -140,7 +144,7 @@ def fads_config(gamma, *, max_inner=20, max_outer=50, mach_mode=MACH_FROM_PRESSU
 # --- pressure model ----------------------------------------------------------------------------
 
 
-@njit
+@njit(forceinline=True)
 def mach_from_pressures(q, p_inf, gamma):
     """M = sqrt(2 q / (gamma P_inf)) (5.9 with rho = 2q/V^2); 0 where the ratio is not > 0."""
     r = 2.0 * q / (gamma * p_inf)
@@ -153,51 +157,70 @@ def _bilerp(c00, c01, c10, c11, wa, wb):
 
 
 @njit
-def cp_and_gradient(mach_axis, alpha_axis, beta_axis, cp, mach, alpha, beta, val, d_mach, d_alpha,
-                    d_beta):
-    """Every port's Cp (``interp3_ports``) and its gradient in (M, alpha, beta), in place.
+def port_major(cp):
+    """The Cp tables flat with the port axis last and padded to ``PORT_LANES`` (pad = 0):
+    element ((i n_alpha + j) n_beta + k) PORT_LANES + p is cp[p, i, j, k], so the ports of one
+    table node are one 512-bit vector (the layout :func:`cp_and_gradient` reads).
+    cp (n_port, n_mach, n_alpha, n_beta) -> (n_mach n_alpha n_beta PORT_LANES,)."""
+    n_port, nm, na, nb = cp.shape
+    out = np.zeros(nm * na * nb * PORT_LANES)
+    for i in range(nm):
+        for j in range(na):
+            for k in range(nb):
+                o = ((i * na + j) * nb + k) * PORT_LANES
+                for p in range(min(n_port, PORT_LANES)):
+                    out[o + p] = cp[p, i, j, k]
+    return out
 
-    cp (n_port, n_mach, n_alpha, n_beta); val, d_* (n_port,). The gradient is that of the
-    trilinear interpolant in the located cell, 0 along a clamped axis. Returns the
-    out-of-range flag.
+
+@njit(forceinline=True)
+def cp_and_gradient(mach_axis, alpha_axis, beta_axis, cpt, mach, alpha, beta, work, cells):
+    """Every port's Cp (``interp3_ports``, bit for bit) and its gradient in (M, alpha, beta).
+
+    cpt: :func:`port_major` tables on these axes; work (4, PORT_LANES) receives rows Cp,
+    dCp/dM, dCp/dalpha, dCp/dbeta (one lane per port; the pad lanes are 0). cells (3,) int:
+    the last call's cell on each axis (-1: none), where the search starts, updated in place
+    (the cells :func:`~instar_dask.core.aero.locate` finds, whatever the start). One cell
+    lookup, the ports side by side, no array views (each would cost reference counting).
+    The gradient is that of the trilinear interpolant in the located cell, 0 along a clamped
+    axis. Returns the out-of-range flag.
     """
-    flag = interp3_ports(mach_axis, alpha_axis, beta_axis, cp, mach, alpha, beta, val)
-    i, wx, fx = locate(mach_axis, mach)
-    j, wy, fy = locate(alpha_axis, alpha)
-    k, wz, fz = locate(beta_axis, beta)
+    i, wx, fx = locate_from(mach_axis, mach, cells[0])
+    j, wy, fy = locate_from(alpha_axis, alpha, cells[1])
+    k, wz, fz = locate_from(beta_axis, beta, cells[2])
+    cells[0], cells[1], cells[2] = i, j, k
     hx = mach_axis[i + 1] - mach_axis[i]
     hy = alpha_axis[j + 1] - alpha_axis[j]
     hz = beta_axis[k + 1] - beta_axis[k]
-    for p in range(cp.shape[0]):
-        t = cp[p]
-        c000, c001, c010, c011 = t[i, j, k], t[i, j, k + 1], t[i, j + 1, k], t[i, j + 1, k + 1]
-        c100, c101 = t[i + 1, j, k], t[i + 1, j, k + 1]
-        c110, c111 = t[i + 1, j + 1, k], t[i + 1, j + 1, k + 1]
-        if fx:
-            d_mach[p] = 0.0
-        else:
-            d_mach[p] = (_bilerp(c100, c101, c110, c111, wy, wz)
-                         - _bilerp(c000, c001, c010, c011, wy, wz)) / hx
-        if fy:
-            d_alpha[p] = 0.0
-        else:
-            d_alpha[p] = (_bilerp(c010, c011, c110, c111, wx, wz)
-                          - _bilerp(c000, c001, c100, c101, wx, wz)) / hy
-        if fz:
-            d_beta[p] = 0.0
-        else:
-            d_beta[p] = (_bilerp(c001, c011, c101, c111, wx, wy)
-                         - _bilerp(c000, c010, c100, c110, wx, wy)) / hz
-    return flag
+    sk = PORT_LANES  # flat offsets of the next beta, alpha and Mach node
+    sj = beta_axis.shape[0] * sk
+    si = alpha_axis.shape[0] * sj
+    o = i * si + j * sj + k * sk
+    for p in range(PORT_LANES):
+        q = o + p
+        c000, c001, c010, c011 = cpt[q], cpt[q + sk], cpt[q + sj], cpt[q + sj + sk]
+        q += si
+        c100, c101, c110, c111 = cpt[q], cpt[q + sk], cpt[q + sj], cpt[q + sj + sk]
+        e00, e01 = _lerp(c000, c001, wz), _lerp(c010, c011, wz)  # as aero._trilinear
+        e10, e11 = _lerp(c100, c101, wz), _lerp(c110, c111, wz)
+        work[0, p] = _lerp(_lerp(e00, e01, wy), _lerp(e10, e11, wy), wx)
+        work[1, p] = 0.0 if fx else (_bilerp(c100, c101, c110, c111, wy, wz)
+                                     - _bilerp(c000, c001, c010, c011, wy, wz)) / hx
+        work[2, p] = 0.0 if fy else (_bilerp(c010, c011, c110, c111, wx, wz)
+                                     - _bilerp(c000, c001, c100, c101, wx, wz)) / hy
+        work[3, p] = 0.0 if fz else (_bilerp(c001, c011, c101, c111, wx, wy)
+                                     - _bilerp(c000, c010, c100, c110, wx, wy)) / hz
+    return fx | fy | fz
 
 
-@njit
-def port_model(mach_axis, alpha_axis, beta_axis, cp, x, mach_in, z, cfg, p_cfd, p_meas, jac,
-               work):
+@njit(forceinline=True)
+def port_model(mach_axis, alpha_axis, beta_axis, cpt, x, mach_in, z, cfg, p_cfd, p_meas, jac,
+               work, cells):
     """Port pressures and Jacobian at local state x (4,) (3.12, 4.34), in place.
 
-    p_cfd (7,) = q Cp + P_inf [Pa]; p_meas (7,) = a + b P + c P^2 [Pa]; jac (7, 4) = dp_meas/dx;
-    work (4, 7) scratch. ``mach_in`` is used in ``MACH_SUPPLIED`` mode. Returns (Mach, flag).
+    cpt: :func:`port_major` tables; p_cfd (7,) = q Cp + P_inf [Pa]; p_meas (7,) = a + b P + c P^2
+    [Pa]; jac (7, 4) = dp_meas/dx; work (4, PORT_LANES) scratch; cells as in
+    :func:`cp_and_gradient`. ``mach_in`` is used in ``MACH_SUPPLIED`` mode. Returns (Mach, flag).
     """
     alpha, beta, q, p_inf = x[0], x[1], x[2], x[3]
     if cfg[CFG_MACH_MODE] == MACH_FROM_PRESSURE:
@@ -208,19 +231,17 @@ def port_model(mach_axis, alpha_axis, beta_axis, cp, x, mach_in, z, cfg, p_cfd, 
         mach = mach_in
         dm_dq = 0.0
         dm_dp = 0.0
-    cpv, d_m, d_a, d_b = work[0], work[1], work[2], work[3]
-    flag = cp_and_gradient(mach_axis, alpha_axis, beta_axis, cp, mach, alpha, beta, cpv, d_m, d_a,
-                           d_b)
+    flag = cp_and_gradient(mach_axis, alpha_axis, beta_axis, cpt, mach, alpha, beta, work, cells)
     n = p_cfd.shape[0]
-    for i in range(n):
-        p = q * cpv[i] + p_inf
+    for i in range(n):  # work rows: Cp, dCp/dM, dCp/dalpha, dCp/dbeta
+        p = q * work[0, i] + p_inf
         p_cfd[i] = p
         p_meas[i] = z[i] + z[n + i] * p + z[2 * n + i] * p * p
         s = z[n + i] + 2.0 * z[2 * n + i] * p
-        jac[i, 0] = s * q * d_a[i]
-        jac[i, 1] = s * q * d_b[i]
-        jac[i, 2] = s * (cpv[i] + q * d_m[i] * dm_dq)
-        jac[i, 3] = s * (1.0 + q * d_m[i] * dm_dp)
+        jac[i, 0] = s * q * work[2, i]
+        jac[i, 1] = s * q * work[3, i]
+        jac[i, 2] = s * (work[0, i] + q * work[1, i] * dm_dq)
+        jac[i, 3] = s * (1.0 + q * work[1, i] * dm_dp)
     return mach, flag
 
 
@@ -231,14 +252,16 @@ def fads_pressures(mach_axis, alpha_axis, beta_axis, cp, x, mach_in, z, cfg, out
     Returns the number of out-of-table lookups.
     """
     n_port = cp.shape[0]
+    cpt = port_major(cp)
     p_cfd = np.empty(n_port)
     p_meas = np.empty(n_port)
     jac = np.empty((n_port, N_LOCAL))
-    work = np.empty((4, n_port))
+    work = np.empty((4, PORT_LANES))
+    cells = np.full(3, -1, dtype=np.int64)
     n_out = 0
     for k in range(x.shape[0]):
-        _, flag = port_model(mach_axis, alpha_axis, beta_axis, cp, x[k], mach_in[k], z, cfg,
-                             p_cfd, p_meas, jac, work)
+        _, flag = port_model(mach_axis, alpha_axis, beta_axis, cpt, x[k], mach_in[k], z, cfg,
+                             p_cfd, p_meas, jac, work, cells)
         n_out += flag
         for i in range(n_port):
             out[k, i] = p_meas[i]
@@ -248,7 +271,7 @@ def fads_pressures(mach_axis, alpha_axis, beta_axis, cp, x, mach_in, z, cfg, out
 # --- small dense linear algebra (no allocation) ------------------------------------------------
 
 
-@njit
+@njit(forceinline=True)
 def chol_factor(a, n, low, d, pivot_min=PIVOT_MIN):
     """Cholesky of the Jacobi-scaled SPD a[:n, :n]: D a D = L L^T, d = 1/sqrt(diag a).
 
@@ -275,7 +298,7 @@ def chol_factor(a, n, low, d, pivot_min=PIVOT_MIN):
     return True
 
 
-@njit
+@njit(forceinline=True)
 def chol_solve(low, d, n, b, out):
     """Solve a out = b with the factor of :func:`chol_factor` (b and out distinct, (n,))."""
     for i in range(n):
@@ -312,7 +335,7 @@ def chol_inverse(low, d, n, out, e, col):
 # --- inner loop (3.87 / 4.38) -----------------------------------------------------------------
 
 
-@njit
+@njit(forceinline=True)
 def _weights(y, sigma, w):
     """w_i = 1/sigma_i^2 where y_i and sigma_i > 0 are finite, else 0."""
     for i in range(y.shape[0]):
@@ -321,7 +344,7 @@ def _weights(y, sigma, w):
                                  and abs(y[i]) < math.inf) else 0.0
 
 
-@njit
+@njit(forceinline=True)
 def _normal_local(jac, y, p_meas, w, x, m, wm, r, nmat, u):
     """r = y - P~ (0 where w = 0); N = A^T W A + Gm^-1; u = A^T W r + Gm^-1 (m - x) (3.87).
 
@@ -347,7 +370,7 @@ def _normal_local(jac, y, p_meas, w, x, m, wm, r, nmat, u):
 
 
 @njit
-def _inner(mach_axis, alpha_axis, beta_axis, cp, y, w, m, wm, tol, mach_in, z, cfg, x, ws):
+def _inner(mach_axis, alpha_axis, beta_axis, cpt, y, w, m, wm, tol, mach_in, z, cfg, x, ws):
     """Inner loop at one time from x (4,), in place (3.87). Returns (status bits, iterations, M).
 
     Each step dx of (3.87) is halved (up to ``MAX_HALVINGS`` times) until the local cost does
@@ -358,11 +381,11 @@ def _inner(mach_axis, alpha_axis, beta_axis, cp, y, w, m, wm, tol, mach_in, z, c
     final x (unless the status is SINGULAR).
     """
     p_cfd, p_meas, jac, work, r, nmat, u, low, dd, dx = ws[:10]
-    xb = ws[19]
+    xb, cells = ws[19], ws[20]
     max_inner = int(cfg[CFG_MAX_INNER])
     status = STATUS_OK
-    mach, flag = port_model(mach_axis, alpha_axis, beta_axis, cp, x, mach_in, z, cfg, p_cfd,
-                            p_meas, jac, work)
+    mach, flag = port_model(mach_axis, alpha_axis, beta_axis, cpt, x, mach_in, z, cfg, p_cfd,
+                            p_meas, jac, work, cells)
     cost = _normal_local(jac, y, p_meas, w, x, m, wm, r, nmat, u)
     it = 0
     converged = False
@@ -379,8 +402,8 @@ def _inner(mach_axis, alpha_axis, beta_axis, cp, y, w, m, wm, tol, mach_in, z, c
         for _h in range(MAX_HALVINGS + 1):
             for a in range(N_LOCAL):
                 x[a] = xb[a] + step * dx[a]
-            mach, flag = port_model(mach_axis, alpha_axis, beta_axis, cp, x, mach_in, z, cfg,
-                                    p_cfd, p_meas, jac, work)
+            mach, flag = port_model(mach_axis, alpha_axis, beta_axis, cpt, x, mach_in, z, cfg,
+                                    p_cfd, p_meas, jac, work, cells)
             c_try = _normal_local(jac, y, p_meas, w, x, m, wm, r, nmat, u)
             if c_try <= cost:
                 accepted = True
@@ -391,8 +414,8 @@ def _inner(mach_axis, alpha_axis, beta_axis, cp, y, w, m, wm, tol, mach_in, z, c
         if not accepted:  # no decrease even for a tiny step: stay at xb
             for a in range(N_LOCAL):
                 x[a] = xb[a]
-            mach, flag = port_model(mach_axis, alpha_axis, beta_axis, cp, x, mach_in, z, cfg,
-                                    p_cfd, p_meas, jac, work)
+            mach, flag = port_model(mach_axis, alpha_axis, beta_axis, cpt, x, mach_in, z, cfg,
+                                    p_cfd, p_meas, jac, work, cells)
             cost = _normal_local(jac, y, p_meas, w, x, m, wm, r, nmat, u)
             converged = True
             break
@@ -415,12 +438,12 @@ def _inner(mach_axis, alpha_axis, beta_axis, cp, y, w, m, wm, tol, mach_in, z, c
 def _workspace(n_port):
     """Scratch arrays of one solve (a tuple, allocated once; see the unpacking in the users)."""
     ng = 3 * n_port
-    return (np.empty(n_port), np.empty(n_port), np.empty((n_port, N_LOCAL)), np.empty((4, n_port)),
+    return (np.empty(n_port), np.empty(n_port), np.empty((n_port, N_LOCAL)), np.empty((4, PORT_LANES)),
             np.empty(n_port), np.empty((N_LOCAL, N_LOCAL)), np.empty(N_LOCAL),
             np.empty((N_LOCAL, N_LOCAL)), np.empty(N_LOCAL), np.empty(N_LOCAL),
             np.empty(n_port), np.empty((N_LOCAL, N_LOCAL)), np.empty((N_LOCAL, ng)),
             np.empty((N_LOCAL, ng)), np.empty(ng), np.empty(ng), np.empty(N_LOCAL),
-            np.empty(N_LOCAL), np.empty(N_LOCAL), np.empty(N_LOCAL))
+            np.empty(N_LOCAL), np.empty(N_LOCAL), np.empty(N_LOCAL), np.full(3, -1, dtype=np.int64))
 
 
 # --- outer loop (4.40-4.41) and consider covariance (4.39) -------------------------------------
@@ -443,7 +466,7 @@ def _gain(jac, w, p_cfd, ninv, g):
             g[a, 2 * n + i] = s * p * p
 
 
-@njit
+@njit(forceinline=True)
 def _accumulate(w, r, p_cfd, hmat, v):
     """H += B_k^T W B_k, v += B_k^T W dy_k for one time (B_k row i: 1, P_i, P_i^2 at i, 7+i, 14+i)."""
     n = w.shape[0]
@@ -493,7 +516,7 @@ def _schur_update(jac, w, p_cfd, u, ninv, g, sc, vc, nu):
             sc[p, q2] += wi * s
 
 
-@njit
+@njit(forceinline=True)
 def _apriori(m, k, last, have_last, cfg, mk):
     """A-priori mean of time k: row k of m, or (``APRIORI_PREVIOUS``, k > 0) the previous
     time's alpha, beta, q with this time's P_inf."""
@@ -505,7 +528,7 @@ def _apriori(m, k, last, have_last, cfg, mk):
 
 
 @njit
-def _inner_pass(mach_axis, alpha_axis, beta_axis, cp, y, sigma, m, wm, tol, mach_in, x_start, z,
+def _inner_pass(mach_axis, alpha_axis, beta_axis, cpt, y, sigma, m, wm, tol, mach_in, x_start, z,
                 cfg, first, want_schur, x_out, status_out, iters_out, mach_out, acc, ws):
     """One sequential inner pass over every time (3.87), accumulating the outer-loop sums.
 
@@ -536,7 +559,7 @@ def _inner_pass(mach_axis, alpha_axis, beta_axis, cp, y, sigma, m, wm, tol, mach
         x[IX_P] = m[k, IX_P]
         _apriori(m, k, last, have_last, cfg, mk)
         _weights(y[k], sigma[k], w)
-        st, it, mach = _inner(mach_axis, alpha_axis, beta_axis, cp, y[k], w, mk, wm, tol,
+        st, it, mach = _inner(mach_axis, alpha_axis, beta_axis, cpt, y[k], w, mk, wm, tol,
                               mach_in[k], z, cfg, x, ws)
         if want_schur and not st & SINGULAR and not chol_factor(nmat, N_LOCAL, low, dd):
             st |= SINGULAR
@@ -575,7 +598,7 @@ def _add_prior(hmat, v, z, m_z, wz):
 
 
 @njit
-def _covariance_pass(mach_axis, alpha_axis, beta_axis, cp, y, sigma, m, wm, mach_in, z, gz, cfg,
+def _covariance_pass(mach_axis, alpha_axis, beta_axis, cpt, y, sigma, m, wm, mach_in, z, gz, cfg,
                      x_out, status_out, pc_out, pn_out, resid_out, ws):
     """Noise-only and consider covariances (4.39) and residuals at the final (x_k, z)."""
     p_cfd, p_meas, jac, work, r, nmat, u, low, dd, dx = ws[:10]
@@ -594,8 +617,8 @@ def _covariance_pass(mach_axis, alpha_axis, beta_axis, cp, y, sigma, m, wm, mach
                 pn_out[k, a, b] = math.nan
         if status_out[k] & SINGULAR:
             continue
-        port_model(mach_axis, alpha_axis, beta_axis, cp, x_out[k], mach_in[k], z, cfg, p_cfd,
-                   p_meas, jac, work)
+        port_model(mach_axis, alpha_axis, beta_axis, cpt, x_out[k], mach_in[k], z, cfg, p_cfd,
+                   p_meas, jac, work, ws[20])
         for a in range(N_LOCAL):
             last[a] = x_out[k, a]
         have_last = True
@@ -736,6 +759,7 @@ def fads_solve(mach_axis, alpha_axis, beta_axis, cp, y, sigma, m, sig_m, tol_x, 
     tol_z in every component (it is then applied). One more inner pass follows at the final z.
     """
     n = y.shape[0]
+    cpt = port_major(cp)
     n_port = y.shape[1]
     ng = 3 * n_port
     ws = _workspace(n_port)
@@ -771,7 +795,7 @@ def fads_solve(mach_axis, alpha_axis, beta_axis, cp, y, sigma, m, sig_m, tol_x, 
     n_outer = 0
     first = True
     if max_outer > 0:
-        _, cost = _inner_pass(mach_axis, alpha_axis, beta_axis, cp, y, sigma, m, wm, tol_x, mach_in,
+        _, cost = _inner_pass(mach_axis, alpha_axis, beta_axis, cpt, y, sigma, m, wm, tol_x, mach_in,
                               x_start, z, cfg, True, schur, x_out, status_out, iters_out, mach_out,
                               acc, ws)
         cost += _add_prior(acc[0], acc[1], z, m_z, wz)
@@ -813,7 +837,7 @@ def fads_solve(mach_axis, alpha_axis, beta_axis, cp, y, sigma, m, sig_m, tol_x, 
                 z_try[a] = z[a] + dz[a]
             _copy_acc(acc, keep)
             x_keep[:, :] = x_out
-            _, c_try = _inner_pass(mach_axis, alpha_axis, beta_axis, cp, y, sigma, m, wm, tol_x,
+            _, c_try = _inner_pass(mach_axis, alpha_axis, beta_axis, cpt, y, sigma, m, wm, tol_x,
                                    mach_in, x_start, z_try, cfg, False, schur, x_out, status_out,
                                    iters_out, mach_out, acc, ws)
             c_try += _add_prior(acc[0], acc[1], z_try, m_z, wz)
@@ -830,7 +854,7 @@ def fads_solve(mach_axis, alpha_axis, beta_axis, cp, y, sigma, m, sig_m, tol_x, 
                     break
         if not converged:
             case_status |= OUTER_NOT_CONVERGED
-    st, cost = _inner_pass(mach_axis, alpha_axis, beta_axis, cp, y, sigma, m, wm, tol_x, mach_in,
+    st, cost = _inner_pass(mach_axis, alpha_axis, beta_axis, cpt, y, sigma, m, wm, tol_x, mach_in,
                            x_start, z, cfg, first, True, x_out, status_out, iters_out, mach_out,
                            acc, ws)
     cost += _add_prior(acc[0], acc[1], z, m_z, wz)
@@ -848,7 +872,7 @@ def fads_solve(mach_axis, alpha_axis, beta_axis, cp, y, sigma, m, sig_m, tol_x, 
         if not (ok_m and ok_c):
             case_status |= SINGULAR
     gz = gz_cond_out if cfg[CFG_CONSIDER] == CONSIDER_CONDITIONAL else gz_out
-    _covariance_pass(mach_axis, alpha_axis, beta_axis, cp, y, sigma, m, wm, mach_in, z, gz,
+    _covariance_pass(mach_axis, alpha_axis, beta_axis, cpt, y, sigma, m, wm, mach_in, z, gz,
                      cfg, x_out, status_out, pc_out, pn_out, resid_out, ws)
     for k in range(n):
         case_status |= status_out[k]

@@ -62,11 +62,16 @@ def test_cp_gradient_is_the_interpolants_derivative_and_values_match_interp3_por
     ax = [np.sort(np.concatenate([[lo, hi], rng.uniform(lo, hi, k)])) for lo, hi, k in
           ((0.3, 30.0, 7), (-0.5, 0.2, 5), (-0.2, 0.2, 4))]
     cp = np.ascontiguousarray(rng.uniform(0.2, 2.0, (7, ax[0].size, ax[1].size, ax[2].size)))
-    val, dm, da, db, ref = (np.empty(7) for _ in range(5))
+    cpt = cf.port_major(cp)
+    work, ref = np.empty((4, cf.PORT_LANES)), np.empty(7)
+    val, dm, da, db = work[0, :7], work[1, :7], work[2, :7], work[3, :7]
+    cells = np.full(3, -1, dtype=np.int64)
     for _ in range(100):
         cell = [rng.integers(0, a.size - 1) for a in ax]
         pt = [a[c] + rng.uniform(0.2, 0.8) * (a[c + 1] - a[c]) for a, c in zip(ax, cell, strict=True)]
-        flag = cf.cp_and_gradient(*ax, cp, *pt, val, dm, da, db)
+        flag = cf.cp_and_gradient(*ax, cpt, *pt, work, cells)
+        assert list(cells) == cell  # the cell locate finds, whatever the previous one
+        assert np.all(work[:, 7:] == 0.0)  # the pad lane
         aero.interp3_ports(*ax, cp, *pt, ref)
         assert flag == 0 and np.array_equal(val, ref)  # bit for bit
         for axis, grad in enumerate((dm, da, db)):
@@ -79,7 +84,7 @@ def test_cp_gradient_is_the_interpolants_derivative_and_values_match_interp3_por
             aero.interp3_ports(*ax, cp, *lo, f_lo)
             np.testing.assert_allclose(grad, (f_hi - f_lo) / (2 * h), rtol=1e-6, atol=1e-9)
     # clamped axis: the interpolant is constant there, so is its derivative
-    flag = cf.cp_and_gradient(*ax, cp, 40.0, 0.0, 0.0, val, dm, da, db)
+    flag = cf.cp_and_gradient(*ax, cpt, 40.0, 0.0, 0.0, work, cells)
     assert flag == 1 and np.all(dm == 0.0) and np.any(da != 0.0)
 
 
@@ -87,13 +92,14 @@ def test_cp_gradient_is_the_interpolants_derivative_and_values_match_interp3_por
 def test_port_model_jacobian_matches_central_differences(tables, mach_mode):
     cfg = cf.fads_config(MARS_GAMMA, mach_mode=mach_mode)
     z = np.ascontiguousarray(Z_TRUE.T.ravel())
-    p_cfd, p_meas, work = np.empty(7), np.empty(7), np.empty((4, 7))
+    p_cfd, p_meas, work = np.empty(7), np.empty(7), np.empty((4, cf.PORT_LANES))
     jac = np.empty((7, 4))
+    cpt = cf.port_major(tables.cp)
     for x in ([-15.63 * DEG, -0.37 * DEG, 6123.0, 17.3], [-16.21 * DEG, 0.53 * DEG, 2210.0, 95.0]):
         x = np.array(x)
         mach_in = 7.1
-        cf.port_model(tables.mach, tables.alpha, tables.beta, tables.cp, x, mach_in, z, cfg, p_cfd,
-                      p_meas, jac, work)
+        cf.port_model(tables.mach, tables.alpha, tables.beta, cpt, x, mach_in, z, cfg, p_cfd,
+                      p_meas, jac, work, np.full(3, -1))
         for j, h in enumerate((1e-7, 1e-7, 1e-4, 1e-6)):
             xp, xm = x.copy(), x.copy()
             xp[j] += h
@@ -144,14 +150,16 @@ def dense_joint(tables, res, y, sigma, settings):
     cfg = settings.kernel_config()
     wm = 1.0 / np.asarray(settings.local_sigma) ** 2
     _, sz, _ = settings.global_vectors()
-    p_cfd, p_meas, work, jac = np.empty(7), np.empty(7), np.empty((4, 7)), np.empty((7, 4))
+    p_cfd, p_meas, work, jac = np.empty(7), np.empty(7), np.empty((4, cf.PORT_LANES)), np.empty((7, 4))
+    cpt = cf.port_major(tables.cp)
+    cells = np.full(3, -1, dtype=np.int64)
     dim = 4 * n + 21
     big = np.zeros((dim, dim))
     big[4 * n:, 4 * n:] = np.diag(1.0 / sz**2)
     blocks = []
     for k in range(n):
-        cf.port_model(tables.mach, tables.alpha, tables.beta, tables.cp, res.x[k], np.nan, res.z,
-                      cfg, p_cfd, p_meas, jac, work)
+        cf.port_model(tables.mach, tables.alpha, tables.beta, cpt, res.x[k], np.nan, res.z,
+                      cfg, p_cfd, p_meas, jac, work, cells)
         w = 1.0 / sigma[k] ** 2
         b = np.zeros((7, 21))
         for i in range(7):
