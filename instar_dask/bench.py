@@ -96,7 +96,8 @@ def cpu_info() -> dict:
     info = {"model": "unknown", "vendor": "unknown", "family": None, "flags": set(), "max_mhz": None,
             "cores": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()}
     try:
-        text = open("/proc/cpuinfo").read()
+        with open("/proc/cpuinfo") as f:
+            text = f.read()
         first = text.split("\n\n")[0]
         for line in first.splitlines():
             key, _, val = line.partition(":")

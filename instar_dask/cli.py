@@ -54,6 +54,7 @@ def main(debug: bool) -> None:
       instar-dask validate flights/f.zarr                check a flight before a long run
       instar-dask reconstruct flights/f.zarr             nominal reconstruction, landing miss
       instar-dask bench                                  kernel speed on this machine
+      instar-dask bench --pipeline pipelines/smoke.toml  ... and a block of that pipeline, stage by stage
 
     Every command has its own --help. Exit codes: 0 ok (or already complete), 1 failure,
     2 bad config or input, 75 run store locked by another run.
@@ -354,13 +355,20 @@ def reconstruct(flight, out, coast_step, no_atmosphere, overwrite, as_json):
               help="Time on this flight's IMU record (default: a synthetic MSL-like record).")
 @click.option("--cases", default=256, show_default=True, type=int, help="Cases per kernel call.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
-def bench(flight, cases, as_json):
+@click.option("--pipeline", "pipeline", type=click.Path(exists=True, dir_okay=False), default=None,
+              help="Also time one block of this pipeline's iteration-0 cases stage by stage: scoring, "
+                   "+ profiles, + atmosphere (per case and per 1,000 cases on all cores).")
+def bench(flight, cases, as_json, pipeline):
     """Time the batched navigation kernel on this machine (under a minute).
 
     \b
     Reports ns per case-step per core, cases/s, the projected time of a 50,000-case 982 s arc,
     the fraction of the double-precision FMA peak (counted flops per step, measured clock and
     vector width) and the speed-up over a NumPy batch reference run in the same invocation.
+    With --pipeline CONFIG it then times a block of that pipeline on its own flight:
+
+    \b
+      instar-dask bench --pipeline pipelines/msl_cfd_dispersion.toml
     """
     from instar_dask.bench import format_bench, run_bench
 
@@ -369,5 +377,19 @@ def bench(flight, cases, as_json):
         from instar_dask.flight import imu_record, load_flight
 
         imu = imu_record(load_flight(flight))
+    lc = None
+    if pipeline:
+        from instar_dask.config import load_config
+
+        lc = load_config(pipeline)  # a bad config stops here, before any timing
     d = run_bench(imu, cases=cases)
-    click.echo(json.dumps(d, default=str) if as_json else format_bench(d))
+    if lc is not None:
+        from instar_dask.stage_bench import format_stage_bench, run_stage_bench
+
+        d["pipeline"] = run_stage_bench(lc, cases=cases)
+    if as_json:
+        click.echo(json.dumps(d, default=str))
+        return
+    click.echo(format_bench(d))
+    if lc is not None:
+        click.echo(format_stage_bench(d["pipeline"]))

@@ -1,0 +1,96 @@
+"""What a pipeline's block costs, stage by stage (``instar-dask bench --pipeline CONFIG``).
+
+One block of iteration-0 draws of the pipeline, in this process on one core, timed the way its
+tasks run it (``reconstruct.reconstruct_block`` on the worker context): scoring only (the
+landing state, no outputs), with the profiles at the output cadence, and with the profiles and
+the atmosphere reconstruction. The differences are the profiles' and the atmosphere's own
+costs, quoted per 1,000 cases on all cores (issue-style figures: "the atmosphere costs X s
+extra per 1,000 valid cases"). Best of ``repeats`` calls, alternating the variants, so a slow
+spell of the machine hits all of them.
+"""
+
+import time
+
+import numpy as np
+
+
+def run_stage_bench(lc, cases: int = 256, repeats: int = 3, *, cores: int | None = None) -> dict:
+    """Time one ``cases``-case block of the pipeline ``lc`` (a LoadedConfig); see the module
+    docstring. ``cores``: the core count the per-1,000-case figures are divided by (default:
+    the usable cores). The flight is built first if the pipeline names an absent synthetic one."""
+    from instar_dask.bench import cpu_info
+    from instar_dask.pipeline import Plan, ensure_flight
+    from instar_dask.reconstruct import reconstruct_block
+    from instar_dask.rounds import atmosphere_params, worker_context
+    from instar_dask.sampling import draw_cases
+
+    if cases < 1 or repeats < 1:
+        raise ValueError(f"cases and repeats must be >= 1, got {cases}, {repeats}")
+    plan = Plan(lc, ensure_flight(lc))
+    t = time.perf_counter()
+    prep, steps, atm = worker_context(plan.inputs)
+    context_s = time.perf_counter() - t
+    d = draw_cases(plan.apriori, plan.extras, int(lc.config.seed), 0, np.arange(cases))
+    par = atmosphere_params(plan.extras, plan.atm_base, d.params[:, 24:])
+
+    def block(outputs, with_atm):
+        t0 = time.perf_counter()
+        reconstruct_block(prep, d.params[:, :9], d.params[:, 9:24], coefficients=plan.coefficients,
+                          output_steps=outputs, atmosphere=atm if with_atm else None,
+                          atm_params=par if with_atm else None)
+        return time.perf_counter() - t0
+
+    variants = {"score": (steps[-1:], False), "profiles": (steps, False)}
+    if atm is not None:
+        variants["atmosphere"] = (steps, True)
+    t = time.perf_counter()
+    for v in variants.values():  # compile (or load from the cache) every variant once
+        block(*v)
+    warm_s = time.perf_counter() - t
+    best = {k: np.inf for k in variants}
+    for _ in range(repeats):
+        for k, v in variants.items():
+            best[k] = min(best[k], block(*v))
+    n_cores = cores or cpu_info()["cores"]
+    per_1000 = {k: v / cases * 1000.0 / n_cores for k, v in best.items()}
+    out = {
+        "pipeline": lc.config.name,
+        "cases": cases,
+        "repeats": repeats,
+        "cores": n_cores,
+        "nodes": int(prep.nodes["node_step"].size),
+        "outputs": int(len(steps)),
+        "atmosphere_window_s": None if plan.inputs.atmosphere_window is None else list(plan.inputs.atmosphere_window),
+        "context_s": context_s,
+        "warm_up_s": warm_s,
+        "block_s": best,
+        "ms_per_case": {k: v / cases * 1e3 for k, v in best.items()},
+        "s_per_1000_cases_all_cores": per_1000,
+        "profiles_extra_s_per_1000": per_1000["profiles"] - per_1000["score"],
+    }
+    if atm is not None:
+        out["atmosphere_extra_s_per_1000"] = per_1000["atmosphere"] - per_1000["profiles"]
+    return out
+
+
+def format_stage_bench(d: dict) -> str:
+    """A short human-readable report of :func:`run_stage_bench`."""
+    ms = d["ms_per_case"]
+    k = d["s_per_1000_cases_all_cores"]
+    lines = [
+        f"pipeline      {d['pipeline']}: one block of {d['cases']} iteration-0 cases, "
+        f"{d['nodes']} integration nodes, {d['outputs']} outputs, best of {d['repeats']}, 1 core",
+        f"scoring       {ms['score']:.1f} ms per case ({k['score']:.1f} s per 1,000 cases on "
+        f"{d['cores']} cores)",
+        f"+ profiles    {ms['profiles']:.1f} ms per case: +{d['profiles_extra_s_per_1000']:.2f} s per "
+        "1,000 cases",
+    ]
+    if "atmosphere_extra_s_per_1000" in d:
+        w = d["atmosphere_window_s"]
+        lines.append(f"+ atmosphere  {ms['atmosphere']:.1f} ms per case: +{d['atmosphere_extra_s_per_1000']:.2f} s "
+                     f"per 1,000 cases (window {w[0]:.0f}-{w[1]:.0f} s)")
+    else:
+        lines.append("atmosphere    off in this pipeline ([atmosphere] enabled = false)")
+    lines.append(f"set-up        worker context {d['context_s']:.1f} s, first calls {d['warm_up_s']:.1f} s "
+                 "(compile or cache load)")
+    return "\n".join(lines)
