@@ -103,7 +103,7 @@ CONSIDER_CONDITIONAL = 1
  CFG_CONSIDER, CFG_ANDERSON) = range(8)
 N_CFG = 8
 
-PORT_LANES = 8  # ports side by side in the Cp lookup (one 512-bit vector of float64)
+PORT_LANES = 8  # ports side by side in the Cp lookup (a table node's 7 ports + pad: 64 bytes)
 PIVOT_MIN = 1e-14  # smallest Cholesky pivot of a unit-diagonal (Jacobi-scaled) matrix
 ANDERSON_PIVOT_MIN = 1e-10  # the same for the Anderson Gram matrix (drop near-dependent columns)
 ANDERSON_RESTART = 2.0  # restart the history when the scaled residual grows by this factor
@@ -160,7 +160,8 @@ def _bilerp(c00, c01, c10, c11, wa, wb):
 def port_major(cp):
     """The Cp tables flat with the port axis last and padded to ``PORT_LANES`` (pad = 0):
     element ((i n_alpha + j) n_beta + k) PORT_LANES + p is cp[p, i, j, k], so the ports of one
-    table node are one 512-bit vector (the layout :func:`cp_and_gradient` reads).
+    table node are 64 contiguous bytes (the layout :func:`cp_and_gradient` reads; the
+    (n_port, ...) layout put them 242 KB apart for the MSL tables).
     cp (n_port, n_mach, n_alpha, n_beta) -> (n_mach n_alpha n_beta PORT_LANES,)."""
     n_port, nm, na, nb = cp.shape
     out = np.zeros(nm * na * nb * PORT_LANES)
