@@ -4,9 +4,10 @@ One block of iteration-0 draws of the pipeline, in this process on one core, tim
 tasks run it (``reconstruct.reconstruct_block`` on the worker context): scoring only (the
 landing state, no outputs), with the profiles at the output cadence, and with the profiles and
 the atmosphere reconstruction. The differences are the profiles' and the atmosphere's own
-costs, quoted per 1,000 cases on all cores (issue-style figures: "the atmosphere costs X s
-extra per 1,000 valid cases"). Best of ``repeats`` calls, alternating the variants, so a slow
-spell of the machine hits all of them.
+costs, quoted per 1,000 cases on all cores, i.e. the one-core time divided by the core count
+(issue-style figures: "the atmosphere costs X s extra per 1,000 valid cases"; with every core
+busy each is somewhat slower, see the kernel bench's all-core line). Best of ``repeats`` calls,
+alternating the variants, so a slow spell of the machine hits all of them.
 """
 
 import time
