@@ -377,19 +377,18 @@ def bench(flight, cases, as_json, pipeline):
         from instar_dask.flight import imu_record, load_flight
 
         imu = imu_record(load_flight(flight))
-    lc = None
+    plan = None
     if pipeline:
         from instar_dask.config import load_config
+        from instar_dask.stage_bench import format_stage_bench, run_stage_bench, stage_bench_plan
 
-        lc = load_config(pipeline)  # a bad config stops here, before any timing
+        plan = stage_bench_plan(load_config(pipeline))  # bad config or input stops here, before any timing
     d = run_bench(imu, cases=cases)
-    if lc is not None:
-        from instar_dask.stage_bench import format_stage_bench, run_stage_bench
-
-        d["pipeline"] = run_stage_bench(lc, cases=cases)
+    if plan is not None:
+        d["pipeline"] = run_stage_bench(plan, cases=cases)
     if as_json:
         click.echo(json.dumps(d, default=str))
         return
     click.echo(format_bench(d))
-    if lc is not None:
+    if plan is not None:
         click.echo(format_stage_bench(d["pipeline"]))

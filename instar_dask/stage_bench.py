@@ -15,19 +15,26 @@ import time
 import numpy as np
 
 
-def run_stage_bench(lc, cases: int = 256, repeats: int = 3, *, cores: int | None = None) -> dict:
-    """Time one ``cases``-case block of the pipeline ``lc`` (a LoadedConfig); see the module
-    docstring. ``cores``: the core count the per-1,000-case figures are divided by (default:
-    the usable cores). The flight is built first if the pipeline names an absent synthetic one."""
-    from instar_dask.bench import cpu_info
+def stage_bench_plan(lc):
+    """The pipeline's Plan (config ``lc``, a LoadedConfig), its flight built first if the config
+    names an absent synthetic one: every input error surfaces here, before any timing."""
     from instar_dask.pipeline import Plan, ensure_flight
+
+    return Plan(lc, ensure_flight(lc))
+
+
+def run_stage_bench(plan, cases: int = 256, repeats: int = 3, *, cores: int | None = None) -> dict:
+    """Time one ``cases``-case block of the pipeline ``plan`` (:func:`stage_bench_plan`); see the
+    module docstring. ``cores``: the core count the per-1,000-case figures are divided by
+    (default: the usable cores)."""
+    from instar_dask.bench import cpu_info
     from instar_dask.reconstruct import reconstruct_block
     from instar_dask.rounds import atmosphere_params, worker_context
     from instar_dask.sampling import draw_cases
 
     if cases < 1 or repeats < 1:
         raise ValueError(f"cases and repeats must be >= 1, got {cases}, {repeats}")
-    plan = Plan(lc, ensure_flight(lc))
+    lc = plan.lc
     t = time.perf_counter()
     prep, steps, atm = worker_context(plan.inputs)
     context_s = time.perf_counter() - t

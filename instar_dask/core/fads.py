@@ -604,6 +604,7 @@ def _covariance_pass(mach_axis, alpha_axis, beta_axis, cpt, y, sigma, m, wm, mac
     """Noise-only and consider covariances (4.39) and residuals at the final (x_k, z)."""
     p_cfd, p_meas, jac, work, r, nmat, u, low, dd, dx = ws[:10]
     w, ninv, g, tmp, e, col, mk, last, x = ws[10:19]
+    cells = ws[20]
     n = y.shape[0]
     n_port = y.shape[1]
     ng = 3 * n_port
@@ -619,7 +620,7 @@ def _covariance_pass(mach_axis, alpha_axis, beta_axis, cpt, y, sigma, m, wm, mac
         if status_out[k] & SINGULAR:
             continue
         port_model(mach_axis, alpha_axis, beta_axis, cpt, x_out[k], mach_in[k], z, cfg, p_cfd,
-                   p_meas, jac, work, ws[20])
+                   p_meas, jac, work, cells)
         for a in range(N_LOCAL):
             last[a] = x_out[k, a]
         have_last = True
