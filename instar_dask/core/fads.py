@@ -69,9 +69,12 @@ non-finite) gets NaN outputs and the next time starts from the last good solutio
 import math
 
 import numpy as np
+from llvmlite import ir
+from numba import types
+from numba.extending import intrinsic
 
 from instar_dask.core._jit import njit
-from instar_dask.core.aero import _lerp, interp2, locate_from
+from instar_dask.core.aero import interp2, locate_from
 
 N_PORT = 7
 N_LOCAL = 4
@@ -151,11 +154,6 @@ def mach_from_pressures(q, p_inf, gamma):
     return math.sqrt(r) if r > 0.0 and r < math.inf else 0.0
 
 
-@njit(forceinline=True)
-def _bilerp(c00, c01, c10, c11, wa, wb):
-    return (1.0 - wa) * ((1.0 - wb) * c00 + wb * c01) + wa * ((1.0 - wb) * c10 + wb * c11)
-
-
 @njit
 def port_major(cp):
     """The Cp tables flat with the port axis last and padded to ``PORT_LANES`` (pad = 0):
@@ -172,6 +170,83 @@ def port_major(cp):
                 for p in range(min(n_port, PORT_LANES)):
                     out[o + p] = cp[p, i, j, k]
     return out
+
+
+@intrinsic
+def _cp_lanes(typingctx, cpt, o, sk, sj, si, wx, wy, wz, hx, hy, hz, fx, fy, fz, work):
+    """The lane arithmetic of :func:`cp_and_gradient` on <PORT_LANES x double> vectors.
+
+    The 8 corners c_ijk of the cell are at flat offsets o + i si + j sj + k sk of cpt; with
+    lerp(a, b, w) = (1 - w) a + w b (``aero._lerp``, whose operations and order are kept lane
+    by lane, with no fast-math flags: the bits of ``aero._trilinear``) work (4, PORT_LANES)
+    receives Cp = lerp(lerp(lerp(c000, c001, wz), lerp(c010, c011, wz), wy), .., wx) and the
+    derivatives along each axis, the difference of the bilinear interpolants on the cell's two
+    faces across that axis divided by the cell width h (0 where that axis is clamped, f != 0).
+    Written out as vectors because LLVM's loop vectoriser leaves an 8-trip loop scalar (it
+    interleaves 4 vectors) and numba runs no SLP pass."""
+    if not all(isinstance(a, types.Array) and a.dtype == types.float64 and a.layout == "C"
+               for a in (cpt, work)):
+        return None  # flat offsets into C-contiguous float64 data only
+    sig = types.void(cpt, o, sk, sj, si, wx, wy, wz, hx, hy, hz, fx, fy, fz, work)
+
+    def codegen(context, builder, sig, args):
+        dbl = ir.DoubleType()
+        vt = ir.VectorType(dbl, PORT_LANES)
+        zero_mask = ir.Constant(ir.VectorType(ir.IntType(32), PORT_LANES), [0] * PORT_LANES)
+
+        def splat(x):
+            v = builder.insert_element(ir.Constant(vt, ir.Undefined), x, ir.Constant(ir.IntType(32), 0))
+            return builder.shuffle_vector(v, ir.Constant(vt, ir.Undefined), zero_mask)
+
+        def idx(i):
+            return context.cast(builder, args[i], sig.args[i], types.intp)
+
+        def f64(i):
+            return context.cast(builder, args[i], sig.args[i], types.float64)
+
+        tab = context.make_array(sig.args[0])(context, builder, args[0])
+        out = context.make_array(sig.args[14])(context, builder, args[14])
+        o_, sk_, sj_, si_ = idx(1), idx(2), idx(3), idx(4)
+
+        def vload(off):
+            ptr = builder.gep(tab.data, [off], inbounds=True)
+            return builder.load(builder.bitcast(ptr, vt.as_pointer()), align=8)
+
+        def vstore(row, v):
+            ptr = builder.gep(out.data, [ir.Constant(ir.IntType(64), row * PORT_LANES)], inbounds=True)
+            builder.store(v, builder.bitcast(ptr, vt.as_pointer()), align=8)
+
+        c = {}
+        for di, base in ((0, o_), (1, builder.add(o_, si_))):
+            c[di, 0, 0] = vload(base)
+            c[di, 0, 1] = vload(builder.add(base, sk_))
+            c[di, 1, 0] = vload(builder.add(base, sj_))
+            c[di, 1, 1] = vload(builder.add(builder.add(base, sj_), sk_))
+        one = ir.Constant(dbl, 1.0)
+        w = {"x": f64(5), "y": f64(6), "z": f64(7)}
+        wv = {k: splat(v) for k, v in w.items()}
+        omv = {k: splat(builder.fsub(one, v)) for k, v in w.items()}  # 1 - w, as in _lerp
+
+        def lerp(a, b, k):  # (1 - w) a + w b
+            return builder.fadd(builder.fmul(omv[k], a), builder.fmul(wv[k], b))
+
+        e00, e01 = lerp(c[0, 0, 0], c[0, 0, 1], "z"), lerp(c[0, 1, 0], c[0, 1, 1], "z")
+        e10, e11 = lerp(c[1, 0, 0], c[1, 0, 1], "z"), lerp(c[1, 1, 0], c[1, 1, 1], "z")
+        vstore(0, lerp(lerp(e00, e01, "y"), lerp(e10, e11, "y"), "x"))
+        zero = ir.Constant(vt, [0.0] * PORT_LANES)
+        def face(ax, side):  # bilinear interpolant on the face c[.., ax = side, ..]
+            u, v = (b for b in range(3) if b != ax)
+            cs = [c[tuple(side if b == ax else (i if b == u else j) for b in range(3))]
+                  for i in (0, 1) for j in (0, 1)]
+            return lerp(lerp(cs[0], cs[1], "xyz"[v]), lerp(cs[2], cs[3], "xyz"[v]), "xyz"[u])
+
+        for ax in range(3):  # d/dM, d/dalpha, d/dbeta: args hx, hy, hz at 8 + ax, fx.. at 11 + ax
+            g = builder.fdiv(builder.fsub(face(ax, 1), face(ax, 0)), splat(f64(8 + ax)))
+            clamped = builder.icmp_signed("!=", idx(11 + ax), ir.Constant(ir.IntType(64), 0))
+            vstore(1 + ax, builder.select(clamped, zero, g))
+        return context.get_dummy_value()
+
+    return sig, codegen
 
 
 @njit(forceinline=True)
@@ -197,20 +272,7 @@ def cp_and_gradient(mach_axis, alpha_axis, beta_axis, cpt, mach, alpha, beta, wo
     sj = beta_axis.shape[0] * sk
     si = alpha_axis.shape[0] * sj
     o = i * si + j * sj + k * sk
-    for p in range(PORT_LANES):
-        q = o + p
-        c000, c001, c010, c011 = cpt[q], cpt[q + sk], cpt[q + sj], cpt[q + sj + sk]
-        q += si
-        c100, c101, c110, c111 = cpt[q], cpt[q + sk], cpt[q + sj], cpt[q + sj + sk]
-        e00, e01 = _lerp(c000, c001, wz), _lerp(c010, c011, wz)  # as aero._trilinear
-        e10, e11 = _lerp(c100, c101, wz), _lerp(c110, c111, wz)
-        work[0, p] = _lerp(_lerp(e00, e01, wy), _lerp(e10, e11, wy), wx)
-        work[1, p] = 0.0 if fx else (_bilerp(c100, c101, c110, c111, wy, wz)
-                                     - _bilerp(c000, c001, c010, c011, wy, wz)) / hx
-        work[2, p] = 0.0 if fy else (_bilerp(c010, c011, c110, c111, wx, wz)
-                                     - _bilerp(c000, c001, c100, c101, wx, wz)) / hy
-        work[3, p] = 0.0 if fz else (_bilerp(c001, c011, c101, c111, wx, wy)
-                                     - _bilerp(c000, c010, c100, c110, wx, wy)) / hz
+    _cp_lanes(cpt, o, sk, sj, si, wx, wy, wz, hx, hy, hz, fx, fy, fz, work)
     return fx | fy | fz
 
 
@@ -316,6 +378,51 @@ def chol_solve(low, d, n, b, out):
         out[i] *= d[i]
 
 
+@njit(forceinline=True)
+def chol_solve4(a, b, out, pivot_min=PIVOT_MIN):
+    """out = a^-1 b for the 4 x 4 SPD a: :func:`chol_factor` then :func:`chol_solve`, the same
+    operations in the same order (the same bits), with the factor held in registers.
+    Returns False where :func:`chol_factor` would (``out`` is then not written)."""
+    a00, a11, a22, a33 = a[0, 0], a[1, 1], a[2, 2], a[3, 3]
+    if not (a00 > 0.0 and a00 < math.inf and a11 > 0.0 and a11 < math.inf
+            and a22 > 0.0 and a22 < math.inf and a33 > 0.0 and a33 < math.inf):
+        return False
+    d0, d1, d2, d3 = (1.0 / math.sqrt(a00), 1.0 / math.sqrt(a11), 1.0 / math.sqrt(a22),
+                      1.0 / math.sqrt(a33))
+    s = a00 * d0 * d0
+    if not s > pivot_min:
+        return False
+    l00 = math.sqrt(s)
+    l10 = a[1, 0] * d1 * d0 / l00
+    l20 = a[2, 0] * d2 * d0 / l00
+    l30 = a[3, 0] * d3 * d0 / l00
+    s = a11 * d1 * d1 - l10 * l10
+    if not s > pivot_min:
+        return False
+    l11 = math.sqrt(s)
+    l21 = (a[2, 1] * d2 * d1 - l20 * l10) / l11
+    l31 = (a[3, 1] * d3 * d1 - l30 * l10) / l11
+    s = a22 * d2 * d2 - l20 * l20 - l21 * l21
+    if not s > pivot_min:
+        return False
+    l22 = math.sqrt(s)
+    l32 = (a[3, 2] * d3 * d2 - l30 * l20 - l31 * l21) / l22
+    s = a33 * d3 * d3 - l30 * l30 - l31 * l31 - l32 * l32
+    if not s > pivot_min:
+        return False
+    l33 = math.sqrt(s)
+    o0 = d0 * b[0] / l00
+    o1 = (d1 * b[1] - l10 * o0) / l11
+    o2 = (d2 * b[2] - l20 * o0 - l21 * o1) / l22
+    o3 = (d3 * b[3] - l30 * o0 - l31 * o1 - l32 * o2) / l33
+    o3 = o3 / l33
+    o2 = (o2 - l32 * o3) / l22
+    o1 = (o1 - l21 * o2 - l31 * o3) / l11
+    o0 = (o0 - l10 * o1 - l20 * o2 - l30 * o3) / l00
+    out[0], out[1], out[2], out[3] = o0 * d0, o1 * d1, o2 * d2, o3 * d3
+    return True
+
+
 @njit
 def chol_inverse(low, d, n, out, e, col):
     """out[:n, :n] = a^-1 from the factor of :func:`chol_factor` (e, col: (n,) scratch)."""
@@ -349,24 +456,49 @@ def _weights(y, sigma, w):
 def _normal_local(jac, y, p_meas, w, x, m, wm, r, nmat, u):
     """r = y - P~ (0 where w = 0); N = A^T W A + Gm^-1; u = A^T W r + Gm^-1 (m - x) (3.87).
 
-    Returns the local cost r^T W r + (x - m)^T Gm^-1 (x - m).
+    Returns the local cost r^T W r + (x - m)^T Gm^-1 (x - m). The 14 sums run side by side in
+    registers, each over the ports in order (the same bits as one sum after another).
     """
+    n = jac.shape[0]
     cost = 0.0
-    for i in range(jac.shape[0]):
-        r[i] = y[i] - p_meas[i] if w[i] > 0.0 else 0.0
-        cost += w[i] * r[i] * r[i]
-    for a in range(N_LOCAL):
-        cost += wm[a] * (m[a] - x[a]) ** 2
-        s = wm[a] * (m[a] - x[a])
-        for i in range(jac.shape[0]):
-            s += jac[i, a] * w[i] * r[i]
-        u[a] = s
-        for b in range(a + 1):
-            s = wm[a] if a == b else 0.0
-            for i in range(jac.shape[0]):
-                s += jac[i, a] * w[i] * jac[i, b]
-            nmat[a, b] = s
-            nmat[b, a] = s
+    for i in range(n):
+        ri = y[i] - p_meas[i] if w[i] > 0.0 else 0.0
+        r[i] = ri
+        cost += w[i] * ri * ri
+    d0, d1, d2, d3 = m[0] - x[0], m[1] - x[1], m[2] - x[2], m[3] - x[3]
+    cost += wm[0] * d0 ** 2
+    cost += wm[1] * d1 ** 2
+    cost += wm[2] * d2 ** 2
+    cost += wm[3] * d3 ** 2
+    s0, s1, s2, s3 = wm[0] * d0, wm[1] * d1, wm[2] * d2, wm[3] * d3
+    n00, n11, n22, n33 = wm[0], wm[1], wm[2], wm[3]
+    n10 = n20 = n21 = n30 = n31 = n32 = 0.0
+    for i in range(n):
+        wi, ri = w[i], r[i]
+        j0, j1, j2, j3 = jac[i, 0], jac[i, 1], jac[i, 2], jac[i, 3]
+        a0, a1, a2, a3 = j0 * wi, j1 * wi, j2 * wi, j3 * wi  # row i of A^T W
+        s0 += a0 * ri
+        s1 += a1 * ri
+        s2 += a2 * ri
+        s3 += a3 * ri
+        n00 += a0 * j0
+        n10 += a1 * j0
+        n11 += a1 * j1
+        n20 += a2 * j0
+        n21 += a2 * j1
+        n22 += a2 * j2
+        n30 += a3 * j0
+        n31 += a3 * j1
+        n32 += a3 * j2
+        n33 += a3 * j3
+    u[0], u[1], u[2], u[3] = s0, s1, s2, s3
+    nmat[0, 0], nmat[1, 1], nmat[2, 2], nmat[3, 3] = n00, n11, n22, n33
+    nmat[1, 0] = nmat[0, 1] = n10
+    nmat[2, 0] = nmat[0, 2] = n20
+    nmat[2, 1] = nmat[1, 2] = n21
+    nmat[3, 0] = nmat[0, 3] = n30
+    nmat[3, 1] = nmat[1, 3] = n31
+    nmat[3, 2] = nmat[2, 3] = n32
     return cost
 
 
@@ -391,9 +523,8 @@ def _inner(mach_axis, alpha_axis, beta_axis, cpt, y, w, m, wm, tol, mach_in, z, 
     it = 0
     converged = False
     while it < max_inner:
-        if not chol_factor(nmat, N_LOCAL, low, dd):
+        if not chol_solve4(nmat, u, dx):
             return status | SINGULAR, it, mach
-        chol_solve(low, dd, N_LOCAL, u, dx)
         for a in range(N_LOCAL):
             if not abs(dx[a]) < math.inf:
                 return status | SINGULAR, it, mach

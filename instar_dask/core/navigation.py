@@ -54,8 +54,6 @@ Outputs at selected nodes (``NAV_QUANTITIES`` then, with an atmosphere window,
 import math
 
 import numpy as np
-from numba import types
-from numba.extending import intrinsic
 
 from instar_dask.constants import MARS_GM_M3_S2, MARS_J2, MARS_OMEGA_RAD_S, MARS_R_EQ_M
 from instar_dask.core._jit import njit
@@ -82,6 +80,8 @@ from instar_dask.core.fastmath import fma
 from instar_dask.core.frames import wrap_pi
 from instar_dask.core.imu import N_IMU_COEFS, apply_coefficients, apply_gyro_matrix
 from instar_dask.core.integrator import N_COEFS, correct, predict, scaled_coefficients
+from instar_dask.core.memory import load as _ld  # unchecked: offsets are row constants
+from instar_dask.core.memory import store as _st
 from instar_dask.core.rotations import euler321_to_quat
 
 NEG_MU = -MARS_GM_M3_S2
@@ -113,38 +113,6 @@ Q0_ROW = 93  # the attitude at the start of the arc (junction corrections)
 ROWS = 97
 assert A_ROW + N_A <= P_ROW and P_ROW + N_ATM_PARAMS <= Q0_ROW and Q0_ROW + 4 <= ROWS and C_ROW + N_IMU_COEFS == A_ROW
 assert F_ROW[2] + 7 == C_ROW and Y_ROW[2] + 10 == F_ROW[0]
-
-
-# ---------------------------------------------------------------------------------------------
-# raw loads/stores: getelementptr inbounds on the data pointer, no negative-index wraparound,
-# so LLVM proves the rows of a block independent and vectorises the lane loop without checks.
-# Only used on the kernel's own workspace, whose offsets are compile-time row constants.
-@intrinsic
-def _ld(typingctx, arr, idx):
-    if not isinstance(arr, types.Array) or not isinstance(idx, types.Integer):
-        return None
-
-    def codegen(context, builder, sig, args):
-        ary = context.make_array(sig.args[0])(context, builder, args[0])
-        i = context.cast(builder, args[1], sig.args[1], types.intp)
-        return builder.load(builder.gep(ary.data, [i], inbounds=True))
-
-    return arr.dtype(arr, idx), codegen
-
-
-@intrinsic
-def _st(typingctx, arr, idx, val):
-    if not isinstance(arr, types.Array) or not isinstance(idx, types.Integer):
-        return None
-
-    def codegen(context, builder, sig, args):
-        ary = context.make_array(sig.args[0])(context, builder, args[0])
-        i = context.cast(builder, args[1], sig.args[1], types.intp)
-        v = context.cast(builder, args[2], sig.args[2], sig.args[0].dtype)
-        builder.store(v, builder.gep(ary.data, [i], inbounds=True))
-        return context.get_dummy_value()
-
-    return types.void(arr, idx, val), codegen
 
 
 # ---------------------------------------------------------------------------------------------

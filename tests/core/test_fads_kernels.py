@@ -141,6 +141,28 @@ def test_scaled_cholesky_solves_and_inverts_badly_scaled_spd_and_rejects_indefin
     assert not cf.chol_factor(a_sing, 4, low, dd)
 
 
+def test_register_cholesky_4x4_is_bit_for_bit_the_general_one_and_fails_where_it_fails():
+    """chol_solve4 (the inner loop's solve) against chol_factor + chol_solve, and numpy."""
+    rng = np.random.default_rng(11)
+    low, dd, x, x4 = np.empty((4, 4)), np.empty(4), np.empty(4), np.empty(4)
+    for trial in range(300):
+        q, _ = np.linalg.qr(rng.standard_normal((4, 4)))
+        d = 10.0 ** rng.uniform(-6, 6, 4)  # alpha, beta [rad] beside q, P [Pa]
+        a = d[:, None] * (q @ np.diag(10.0 ** rng.uniform(0, 8, 4)) @ q.T) * d[None, :]
+        b = rng.standard_normal(4) * d
+        if trial % 10 == 0:  # indefinite, non-finite, or a pivot under PIVOT_MIN
+            a[trial % 4, trial % 4] = (-1.0, np.inf, np.nan, a[0, 0])[trial // 10 % 4]
+            if trial // 10 % 4 == 3:
+                a[1, 0] = a[0, 1] = math.sqrt(a[0, 0] * a[1, 1])  # singular to rounding
+        ok = cf.chol_factor(a, 4, low, dd)
+        assert cf.chol_solve4(a, b, x4) == ok
+        if ok:
+            cf.chol_solve(low, dd, 4, b, x)
+            assert np.array_equal(x4, x)  # bit for bit
+            # backward error at rounding level (numpy's solve would meet the same bound)
+            assert np.all(np.abs(a @ x4 - b) <= 1e-12 * (np.abs(a) @ np.abs(x4) + np.abs(b)))
+
+
 # --- outer loop sums and covariances against a dense joint assembly ----------------------------
 
 
