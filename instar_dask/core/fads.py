@@ -250,17 +250,10 @@ def _cp_lanes(typingctx, cpt, o, sk, sj, si, wx, wy, wz, hx, hy, hz, fx, fy, fz,
 
 
 @njit(forceinline=True)
-def cp_and_gradient(mach_axis, alpha_axis, beta_axis, cpt, mach, alpha, beta, work, cells):
-    """Every port's Cp (``interp3_ports``, bit for bit) and its gradient in (M, alpha, beta).
-
-    cpt: :func:`port_major` tables on these axes; work (4, PORT_LANES) receives rows Cp,
-    dCp/dM, dCp/dalpha, dCp/dbeta (one lane per port; the pad lanes are 0). cells (3,) int:
-    the last call's cell on each axis (-1: none), where the search starts, updated in place
-    (the cells :func:`~instar_dask.core.aero.locate` finds, whatever the start). One cell
-    lookup, the ports side by side, no array views (each would cost reference counting).
-    The gradient is that of the trilinear interpolant in the located cell, 0 along a clamped
-    axis. Returns the out-of-range flag.
-    """
+def _cell(mach_axis, alpha_axis, beta_axis, mach, alpha, beta, cells):
+    """The Cp lookup's cell: flat offset of its first corner in the :func:`port_major` tables,
+    the alpha and Mach node strides (beta's is PORT_LANES), and per axis the weight, the cell
+    width and the clamp flag; ``cells`` as in :func:`cp_and_gradient`."""
     i, wx, fx = locate_from(mach_axis, mach, cells[0])
     j, wy, fy = locate_from(alpha_axis, alpha, cells[1])
     k, wz, fz = locate_from(beta_axis, beta, cells[2])
@@ -272,7 +265,32 @@ def cp_and_gradient(mach_axis, alpha_axis, beta_axis, cpt, mach, alpha, beta, wo
     sj = beta_axis.shape[0] * sk
     si = alpha_axis.shape[0] * sj
     o = i * si + j * sj + k * sk
-    _cp_lanes(cpt, o, sk, sj, si, wx, wy, wz, hx, hy, hz, fx, fy, fz, work)
+    return o, sj, si, wx, wy, wz, hx, hy, hz, fx, fy, fz
+
+
+@njit(forceinline=True)
+def cp_and_gradient(mach_axis, alpha_axis, beta_axis, cpt, mach, alpha, beta, work, cells):
+    """Every port's Cp (``interp3_ports``, bit for bit) and its gradient in (M, alpha, beta).
+
+    cpt: :func:`port_major` tables on these axes; work (4, PORT_LANES) receives rows Cp,
+    dCp/dM, dCp/dalpha, dCp/dbeta (one lane per port; the pad lanes are 0). cells (3,) int:
+    the last call's cell on each axis (-1: none), where the search starts, updated in place
+    (the cells :func:`~instar_dask.core.aero.locate` finds, whatever the start). One cell
+    lookup, the ports side by side, no array views (each would cost reference counting).
+    The gradient is that of the trilinear interpolant in the located cell, 0 along a clamped
+    axis. Returns the out-of-range flag.
+    """
+    o, sj, si, wx, wy, wz, hx, hy, hz, fx, fy, fz = _cell(mach_axis, alpha_axis, beta_axis, mach, alpha, beta, cells)
+    _cp_lanes(cpt, o, PORT_LANES, sj, si, wx, wy, wz, hx, hy, hz, fx, fy, fz, work)
+    return fx | fy | fz
+
+
+@njit(forceinline=True)
+def cp_values(mach_axis, alpha_axis, beta_axis, cpt, mach, alpha, beta, work, cells):
+    """Row 0 (Cp) of :func:`cp_and_gradient`, the same bits, without the gradient (rows 1-3
+    are set to 0: with every axis marked clamped the compiler drops their arithmetic)."""
+    o, sj, si, wx, wy, wz, hx, hy, hz, fx, fy, fz = _cell(mach_axis, alpha_axis, beta_axis, mach, alpha, beta, cells)
+    _cp_lanes(cpt, o, PORT_LANES, sj, si, wx, wy, wz, hx, hy, hz, 1, 1, 1, work)
     return fx | fy | fz
 
 
@@ -305,6 +323,23 @@ def port_model(mach_axis, alpha_axis, beta_axis, cpt, x, mach_in, z, cfg, p_cfd,
         jac[i, 1] = s * q * work[3, i]
         jac[i, 2] = s * (work[0, i] + q * work[1, i] * dm_dq)
         jac[i, 3] = s * (1.0 + q * work[1, i] * dm_dp)
+    return mach, flag
+
+
+@njit(forceinline=True)
+def port_values(mach_axis, alpha_axis, beta_axis, cpt, x, mach_in, z, cfg, p_cfd, p_meas, work, cells):
+    """p_cfd and p_meas of :func:`port_model` (the same bits) without the Jacobian; (Mach, flag)."""
+    alpha, beta, q, p_inf = x[0], x[1], x[2], x[3]
+    if cfg[CFG_MACH_MODE] == MACH_FROM_PRESSURE:
+        mach = mach_from_pressures(q, p_inf, cfg[CFG_GAMMA])
+    else:
+        mach = mach_in
+    flag = cp_values(mach_axis, alpha_axis, beta_axis, cpt, mach, alpha, beta, work, cells)
+    n = p_cfd.shape[0]
+    for i in range(n):
+        p = q * work[0, i] + p_inf
+        p_cfd[i] = p
+        p_meas[i] = z[i] + z[n + i] * p + z[2 * n + i] * p * p
     return mach, flag
 
 
@@ -453,15 +488,10 @@ def _weights(y, sigma, w):
 
 
 @njit(forceinline=True)
-def _normal_local(jac, y, p_meas, w, x, m, wm, r, nmat, u):
-    """r = y - P~ (0 where w = 0); N = A^T W A + Gm^-1; u = A^T W r + Gm^-1 (m - x) (3.87).
-
-    Returns the local cost r^T W r + (x - m)^T Gm^-1 (x - m). The 14 sums run side by side in
-    registers, each over the ports in order (the same bits as one sum after another).
-    """
-    n = jac.shape[0]
+def _residual_cost(y, p_meas, w, x, m, wm, r):
+    """r = y - P~ (0 where w = 0), in place; returns r^T W r + (x - m)^T Gm^-1 (x - m) (3.87)."""
     cost = 0.0
-    for i in range(n):
+    for i in range(y.shape[0]):
         ri = y[i] - p_meas[i] if w[i] > 0.0 else 0.0
         r[i] = ri
         cost += w[i] * ri * ri
@@ -470,6 +500,19 @@ def _normal_local(jac, y, p_meas, w, x, m, wm, r, nmat, u):
     cost += wm[1] * d1 ** 2
     cost += wm[2] * d2 ** 2
     cost += wm[3] * d3 ** 2
+    return cost
+
+
+@njit(forceinline=True)
+def _normal_local(jac, y, p_meas, w, x, m, wm, r, nmat, u):
+    """r = y - P~ (0 where w = 0); N = A^T W A + Gm^-1; u = A^T W r + Gm^-1 (m - x) (3.87).
+
+    Returns the local cost r^T W r + (x - m)^T Gm^-1 (x - m). The 14 sums run side by side in
+    registers, each over the ports in order (the same bits as one sum after another).
+    """
+    n = jac.shape[0]
+    cost = _residual_cost(y, p_meas, w, x, m, wm, r)
+    d0, d1, d2, d3 = m[0] - x[0], m[1] - x[1], m[2] - x[2], m[3] - x[3]
     s0, s1, s2, s3 = wm[0] * d0, wm[1] * d1, wm[2] * d2, wm[3] * d3
     n00, n11, n22, n33 = wm[0], wm[1], wm[2], wm[3]
     n10 = n20 = n21 = n30 = n31 = n32 = 0.0
@@ -503,15 +546,18 @@ def _normal_local(jac, y, p_meas, w, x, m, wm, r, nmat, u):
 
 
 @njit
-def _inner(mach_axis, alpha_axis, beta_axis, cpt, y, w, m, wm, tol, mach_in, z, cfg, x, ws):
+def _inner(mach_axis, alpha_axis, beta_axis, cpt, y, w, m, wm, tol, mach_in, z, cfg, x, ws,
+           need_jac):
     """Inner loop at one time from x (4,), in place (3.87). Returns (status bits, iterations, M).
 
     Each step dx of (3.87) is halved (up to ``MAX_HALVINGS`` times) until the local cost does
     not increase: the dispersed Cp tables are piecewise linear with random kinks at every
     node, where undamped Gauss-Newton steps can cycle between two cells. Converged when every
     |step| < tol; a step that cannot decrease the cost at all leaves x (a minimum to rounding).
-    On return the workspace ``ws`` holds the model, Jacobian, residual and normal matrix at the
-    final x (unless the status is SINGULAR).
+    On return the workspace ``ws`` holds the model and residual at the final x and, if
+    ``need_jac``, its Jacobian and normal matrix (unless the status is SINGULAR). Without
+    ``need_jac`` a trial whose step is already below tol (it ends the loop, whether kept or
+    halved) evaluates only the pressures and the cost: the same x, cost and status bits.
     """
     p_cfd, p_meas, jac, work, r, nmat, u, low, dd, dx = ws[:10]
     xb, cells = ws[19], ws[20]
@@ -532,11 +578,19 @@ def _inner(mach_axis, alpha_axis, beta_axis, cpt, y, w, m, wm, tol, mach_in, z, 
         step = 1.0
         accepted = False
         for _h in range(MAX_HALVINGS + 1):
+            last = not need_jac  # this trial's step is below tol: the loop ends after it
             for a in range(N_LOCAL):
                 x[a] = xb[a] + step * dx[a]
-            mach, flag = port_model(mach_axis, alpha_axis, beta_axis, cpt, x, mach_in, z, cfg,
-                                    p_cfd, p_meas, jac, work, cells)
-            c_try = _normal_local(jac, y, p_meas, w, x, m, wm, r, nmat, u)
+                if not abs(step * dx[a]) < tol[a]:
+                    last = False
+            if last:
+                mach, flag = port_values(mach_axis, alpha_axis, beta_axis, cpt, x, mach_in, z, cfg,
+                                         p_cfd, p_meas, work, cells)
+                c_try = _residual_cost(y, p_meas, w, x, m, wm, r)
+            else:
+                mach, flag = port_model(mach_axis, alpha_axis, beta_axis, cpt, x, mach_in, z, cfg,
+                                        p_cfd, p_meas, jac, work, cells)
+                c_try = _normal_local(jac, y, p_meas, w, x, m, wm, r, nmat, u)
             if c_try <= cost:
                 accepted = True
                 cost = c_try
@@ -692,7 +746,7 @@ def _inner_pass(mach_axis, alpha_axis, beta_axis, cpt, y, sigma, m, wm, tol, mac
         _apriori(m, k, last, have_last, cfg, mk)
         _weights(y[k], sigma[k], w)
         st, it, mach = _inner(mach_axis, alpha_axis, beta_axis, cpt, y[k], w, mk, wm, tol,
-                              mach_in[k], z, cfg, x, ws)
+                              mach_in[k], z, cfg, x, ws, want_schur)
         if want_schur and not st & SINGULAR and not chol_factor(nmat, N_LOCAL, low, dd):
             st |= SINGULAR
         status_out[k] = st

@@ -74,6 +74,9 @@ def test_cp_gradient_is_the_interpolants_derivative_and_values_match_interp3_por
         assert np.all(work[:, 7:] == 0.0)  # the pad lane
         aero.interp3_ports(*ax, cp, *pt, ref)
         assert flag == 0 and np.array_equal(val, ref)  # bit for bit
+        work_v = np.full((4, cf.PORT_LANES), np.nan)
+        assert cf.cp_values(*ax, cpt, *pt, work_v, cells.copy()) == 0
+        assert np.array_equal(work_v[0], work[0]) and np.all(work_v[1:] == 0.0)  # the value-only lookup
         for axis, grad in enumerate((dm, da, db)):
             h = 1e-6 * (ax[axis][cell[axis] + 1] - ax[axis][cell[axis]])
             lo, hi = list(pt), list(pt)
@@ -100,6 +103,10 @@ def test_port_model_jacobian_matches_central_differences(tables, mach_mode):
         mach_in = 7.1
         cf.port_model(tables.mach, tables.alpha, tables.beta, cpt, x, mach_in, z, cfg, p_cfd,
                       p_meas, jac, work, np.full(3, -1))
+        pv_cfd, pv_meas = np.empty(7), np.empty(7)  # the value-only model: the same bits
+        cf.port_values(tables.mach, tables.alpha, tables.beta, cpt, x, mach_in, z, cfg, pv_cfd,
+                       pv_meas, np.empty((4, cf.PORT_LANES)), np.full(3, -1))
+        assert np.array_equal(pv_cfd, p_cfd) and np.array_equal(pv_meas, p_meas)
         for j, h in enumerate((1e-7, 1e-7, 1e-4, 1e-6)):
             xp, xm = x.copy(), x.copy()
             xp[j] += h
