@@ -237,6 +237,7 @@ def _cp_lanes(typingctx, cpt, o, sk, sj, si, wx, wy, wz, hx, hy, hz, fx, fy, fz,
         e10, e11 = lerp(c[1, 0, 0], c[1, 0, 1], "z"), lerp(c[1, 1, 0], c[1, 1, 1], "z")
         vstore(0, lerp(lerp(e00, e01, "y"), lerp(e10, e11, "y"), "x"))
         zero = ir.Constant(vt, [0.0] * PORT_LANES)
+
         def face(ax, side):  # bilinear interpolant on the face c[.., ax = side, ..]
             u, v = (b for b in range(3) if b != ax)
             cs = [c[tuple(side if b == ax else (i if b == u else j) for b in range(3))]
@@ -298,6 +299,27 @@ def cp_values(mach_axis, alpha_axis, beta_axis, cpt, mach, alpha, beta, work, ce
 
 
 @njit(forceinline=True)
+def _mach(x, mach_in, cfg):
+    """(M, dM/dq, dM/dP_inf) at local state x: from the pressures (5.9) or ``mach_in`` as given."""
+    if cfg[CFG_MACH_MODE] == MACH_FROM_PRESSURE:
+        mach = mach_from_pressures(x[2], x[3], cfg[CFG_GAMMA])
+        dm_dq = 0.5 * mach / x[2] if mach > 0.0 else 0.0
+        dm_dp = -0.5 * mach / x[3] if mach > 0.0 else 0.0
+        return mach, dm_dq, dm_dp
+    return mach_in, 0.0, 0.0
+
+
+@njit(forceinline=True)
+def _pressures(q, p_inf, z, cp, p_cfd, p_meas):
+    """p_cfd = q Cp + P_inf and the transducer outputs p_meas = a + b P + c P^2 (3.12, 4.34)."""
+    n = p_cfd.shape[0]
+    for i in range(n):
+        p = q * cp[0, i] + p_inf
+        p_cfd[i] = p
+        p_meas[i] = z[i] + z[n + i] * p + z[2 * n + i] * p * p
+
+
+@njit(forceinline=True)
 def port_model(mach_axis, alpha_axis, beta_axis, cpt, x, mach_in, z, cfg, p_cfd, p_meas, jac,
                work, cells):
     """Port pressures and Jacobian at local state x (4,) (3.12, 4.34), in place.
@@ -306,22 +328,13 @@ def port_model(mach_axis, alpha_axis, beta_axis, cpt, x, mach_in, z, cfg, p_cfd,
     [Pa]; jac (7, 4) = dp_meas/dx; work (4, PORT_LANES) scratch; cells as in
     :func:`cp_and_gradient`. ``mach_in`` is used in ``MACH_SUPPLIED`` mode. Returns (Mach, flag).
     """
-    alpha, beta, q, p_inf = x[0], x[1], x[2], x[3]
-    if cfg[CFG_MACH_MODE] == MACH_FROM_PRESSURE:
-        mach = mach_from_pressures(q, p_inf, cfg[CFG_GAMMA])
-        dm_dq = 0.5 * mach / q if mach > 0.0 else 0.0
-        dm_dp = -0.5 * mach / p_inf if mach > 0.0 else 0.0
-    else:
-        mach = mach_in
-        dm_dq = 0.0
-        dm_dp = 0.0
-    flag = cp_and_gradient(mach_axis, alpha_axis, beta_axis, cpt, mach, alpha, beta, work, cells)
+    q = x[2]
+    mach, dm_dq, dm_dp = _mach(x, mach_in, cfg)
+    flag = cp_and_gradient(mach_axis, alpha_axis, beta_axis, cpt, mach, x[0], x[1], work, cells)
+    _pressures(q, x[3], z, work, p_cfd, p_meas)
     n = p_cfd.shape[0]
     for i in range(n):  # work rows: Cp, dCp/dM, dCp/dalpha, dCp/dbeta
-        p = q * work[0, i] + p_inf
-        p_cfd[i] = p
-        p_meas[i] = z[i] + z[n + i] * p + z[2 * n + i] * p * p
-        s = z[n + i] + 2.0 * z[2 * n + i] * p
+        s = z[n + i] + 2.0 * z[2 * n + i] * p_cfd[i]
         jac[i, 0] = s * q * work[2, i]
         jac[i, 1] = s * q * work[3, i]
         jac[i, 2] = s * (work[0, i] + q * work[1, i] * dm_dq)
@@ -332,17 +345,9 @@ def port_model(mach_axis, alpha_axis, beta_axis, cpt, x, mach_in, z, cfg, p_cfd,
 @njit(forceinline=True)
 def port_values(mach_axis, alpha_axis, beta_axis, cpt, x, mach_in, z, cfg, p_cfd, p_meas, work, cells):
     """p_cfd and p_meas of :func:`port_model` (the same bits) without the Jacobian; (Mach, flag)."""
-    alpha, beta, q, p_inf = x[0], x[1], x[2], x[3]
-    if cfg[CFG_MACH_MODE] == MACH_FROM_PRESSURE:
-        mach = mach_from_pressures(q, p_inf, cfg[CFG_GAMMA])
-    else:
-        mach = mach_in
-    flag = cp_values(mach_axis, alpha_axis, beta_axis, cpt, mach, alpha, beta, work, cells)
-    n = p_cfd.shape[0]
-    for i in range(n):
-        p = q * work[0, i] + p_inf
-        p_cfd[i] = p
-        p_meas[i] = z[i] + z[n + i] * p + z[2 * n + i] * p * p
+    mach = _mach(x, mach_in, cfg)[0]
+    flag = cp_values(mach_axis, alpha_axis, beta_axis, cpt, mach, x[0], x[1], work, cells)
+    _pressures(x[2], x[3], z, work, p_cfd, p_meas)
     return mach, flag
 
 
@@ -562,8 +567,8 @@ def _inner(mach_axis, alpha_axis, beta_axis, cpt, y, w, m, wm, tol, mach_in, z, 
     ``need_jac`` a trial whose step is already below tol (it ends the loop, whether kept or
     halved) evaluates only the pressures and the cost: the same x, cost and status bits.
     """
-    p_cfd, p_meas, jac, work, r, nmat, u, low, dd, dx = ws[:10]
-    xb, cells = ws[19], ws[20]
+    p_cfd, p_meas, jac, work, r, nmat, u = ws[:7]
+    dx, xb, cells = ws[9], ws[19], ws[20]
     max_inner = int(cfg[CFG_MAX_INNER])
     status = STATUS_OK
     mach, flag = port_model(mach_axis, alpha_axis, beta_axis, cpt, x, mach_in, z, cfg, p_cfd,

@@ -3,10 +3,9 @@
 ``load(arr, i)`` / ``store(arr, i, value)`` address element ``i`` of the array's flat data
 (C order) with ``getelementptr inbounds``: no negative-index wraparound and no bounds check.
 Numba's own indexing adds the wraparound, which leaves LLVM unable to prove the lanes of a
-loop independent ("too many SCEV assumptions"), so the loop stays scalar; with these the lane
-loops of the navigation kernel and of the FADS Cp lookup compile to vector code. Only for
-offsets the caller has proven in range (tests run with ``NUMBA_BOUNDSCHECK=1`` do not see
-these accesses).
+loop independent ("too many SCEV assumptions"), so the loop stays scalar; with these the
+navigation kernel's lane loops compile to vector code. Only for offsets the caller has
+proven in range (tests run with ``NUMBA_BOUNDSCHECK=1`` do not see these accesses).
 """
 
 from __future__ import annotations
