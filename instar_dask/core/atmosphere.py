@@ -153,15 +153,22 @@ def sigma_ca(mach, cfg):
 
 
 @njit(forceinline=True)
+def sigma_slope(mach, lo, hi, rel_lo, rel_hi):
+    """(sigma_CA(M), d sigma_CA / dM) of :func:`sigma_ca` from the four settings (Mach lo,
+    hi, relative sigma at lo, at hi): for a loop over cases that reads them once."""
+    if mach >= hi:
+        return rel_hi, 0.0
+    if mach <= lo:
+        return rel_lo, 0.0
+    d = (rel_hi - rel_lo) / (hi - lo)
+    return rel_lo + (mach - lo) * d, d
+
+
+@njit(forceinline=True)
 def sigma_ca_slope(mach, cfg):
     """(sigma_CA(M), d sigma_CA / dM) of :func:`sigma_ca`."""
-    lo, hi = cfg[CFG_SIG_MACH_LO], cfg[CFG_SIG_MACH_HI]
-    if mach >= hi:
-        return cfg[CFG_SIG_REL_HI], 0.0
-    if mach <= lo:
-        return cfg[CFG_SIG_REL_LO], 0.0
-    d = (cfg[CFG_SIG_REL_HI] - cfg[CFG_SIG_REL_LO]) / (hi - lo)
-    return cfg[CFG_SIG_REL_LO] + (mach - lo) * d, d
+    return sigma_slope(mach, cfg[CFG_SIG_MACH_LO], cfg[CFG_SIG_MACH_HI], cfg[CFG_SIG_REL_LO],
+                       cfg[CFG_SIG_REL_HI])
 
 
 @njit(forceinline=True)

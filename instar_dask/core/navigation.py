@@ -65,6 +65,10 @@ from instar_dask.core.atmosphere import (
     CFG_GAS_CONSTANT,
     CFG_MAX_ITER,
     CFG_MOLAR_MASS,
+    CFG_SIG_MACH_HI,
+    CFG_SIG_MACH_LO,
+    CFG_SIG_REL_HI,
+    CFG_SIG_REL_LO,
     CFG_TOL,
     N_ATM_PARAMS,
     N_CFG,
@@ -73,7 +77,7 @@ from instar_dask.core.atmosphere import (
     flow_angles,
     mach_iteration,
     mass_at,
-    sigma_ca_slope,
+    sigma_slope,
     total_angle,
 )
 from instar_dask.core.fastmath import fma
@@ -608,22 +612,26 @@ def _blk_rk4(W, b0, b1, src, dst, h, im0, im1, lev, lever_on):
 
 
 # --- the atmosphere of a group of blocks at one node, in passes over the lanes ----------------
-# Per lane the result is _atm_lane's, bit for bit. Pass 1 evaluates the flow and everything
-# atm_step does before its Mach iteration (its own branch-free prelude, vector code but for the
-# table lookups); pass 2 iterates all lanes side by side in each lane's C_A cell of the previous
-# node, for as long as the iterate stays where atm_step's cell walk would return that same cell
-# and weight (inside it, or clamped beyond an end cell of the table); pass 3 runs atm_step's
-# own iteration for any lane that left its cell or had none, and stores. Lanes side by side hide
-# the latency of the divisions and square roots that one case's iteration chains one after
-# the other.
+# Per lane the result is _atm_lane's, bit for bit. Pass 1a evaluates the flow and everything
+# atm_step does before its Mach iteration (its own branch-free prelude, vector code); pass 1b
+# finds each lane's alpha_T cell and its C_A cell values, in vector code for the lanes whose cell
+# is the one they hold from the last node; pass 2 iterates all lanes side by side, each in the
+# C_A cell where atm_step's cell walk would put its iterate (inside it, or clamped beyond an end
+# cell of the table). Moving an iterate to another cell is the only scalar step, and only the
+# lanes that need it take it (_atm_relocate); atm_step's own iteration (pass 3a) is left for a
+# lane whose iterate has no cell. Pass 3b stores. Lanes side by side hide the latency of the
+# divisions and square roots that one case's iteration chains one after the other.
 XS_M, XS_ND, XS_VGP, XS_P, XS_DISP, XS_C0, XS_C1, XS_XA, XS_XB, XS_DCA = range(10)
 XS_STATE, XS_RHO, XS_CA, XS_V, XS_G, XS_H, XS_AT, XS_J, XS_FY, XS_FX, XS_DISPERSED = range(10, 21)
 XS_LO, XS_HI = 21, 22  # the cell is the table's first / last
 XS_M0, XS_WY, XS_I = 23, 24, 25  # the Mach guess, the alpha_T weight, the Mach cell (-1: none)
 XS_CNT = 26  # 4 rows: the group's ATM_STATUS_NAMES counts, flushed to ``status`` at its end
-N_XS = 30
+# the C_A cell (i, j) whose values a lane holds (NaN: none), its 4 table values, alpha_T nodes
+XS_KI, XS_KJ, XS_T00, XS_T01, XS_T10, XS_T11, XS_YA, XS_YB = range(30, 38)
+N_XS = 38
 GROUP_LANES = GROUP_BLOCKS * LANES
 ATM_ACTIVE, ATM_CONVERGED, ATM_INVALID, ATM_FALLBACK = 0.0, 1.0, 2.0, 3.0  # XS_STATE values
+ATM_MISS = 4.0  # pass 1b: the lane's held cell is not this node's
 
 
 @njit(forceinline=True)
@@ -663,14 +671,47 @@ def _atm_flow(W, X, b0, b1, cur, t, first, im, mb, lev, LEVER, cb, cfg):
 
 @njit(forceinline=True)
 def _atm_cells(W, X, b0, b1, ca_mach, ca_alpha, ca_table):
-    """Pass 1b (scalar): the alpha_T cell, and the C_A cell of the last node at this alpha_T
-    (state ATM_FALLBACK where there is none)."""
+    """Pass 1b: the alpha_T cell, and the C_A cell of the last node at this alpha_T (Mach cell
+    -1 where there is none). Vector code for the lanes still in the cell they hold (the last
+    node's, alpha_T strictly inside it: ``locate_from`` returns that cell and the same
+    weight); the others (scalar) search and hold their new cell. Returns the number of lanes
+    whose Mach guess may lie outside their cell (then :func:`_atm_relocate`)."""
     V = LANES
     NG = GROUP_LANES
+    n_miss = 0
+    n_check = 0
+    for b in range(b0, b1):
+        for l in range(V):
+            s = (b - b0) * V + l
+            a = b * (ROWS * V) + l + A_ROW * V
+            ci_f, cj_f = _ld(W, a + 9 * V), _ld(W, a + 10 * V)
+            at = _ld(X, XS_AT * NG + s)
+            ya, yb = _ld(X, XS_YA * NG + s), _ld(X, XS_YB * NG + s)
+            hit = (ci_f == _ld(X, XS_KI * NG + s)) & (cj_f == _ld(X, XS_KJ * NG + s)) & (ya <= at) & (at < yb)
+            wy = (at - ya) / (yb - ya)
+            c0 = _lerp(_ld(X, XS_T00 * NG + s), _ld(X, XS_T01 * NG + s), wy)
+            c1 = _lerp(_ld(X, XS_T10 * NG + s), _ld(X, XS_T11 * NG + s), wy)
+            _st(X, XS_J * NG + s, cj_f)
+            _st(X, XS_WY * NG + s, wy)
+            _st(X, XS_FY * NG + s, 0.0)
+            _st(X, XS_FX * NG + s, 0.0)
+            _st(X, XS_I * NG + s, ci_f)
+            _st(X, XS_C0 * NG + s, c0)
+            _st(X, XS_C1 * NG + s, c1)
+            _st(X, XS_DCA * NG + s, (c1 - c0) / (_ld(X, XS_XB * NG + s) - _ld(X, XS_XA * NG + s)))
+            _st(X, XS_STATE * NG + s, ATM_ACTIVE if hit else ATM_MISS)
+            n_miss += 0 if hit else 1
+            ok = hit and _in_cell(_ld(X, XS_M * NG + s), _ld(X, XS_XA * NG + s), _ld(X, XS_XB * NG + s),
+                                  _ld(X, XS_LO * NG + s) != 0.0, _ld(X, XS_HI * NG + s) != 0.0)
+            n_check += 0 if ok else 1
+    if n_miss == 0:
+        return n_check
     last = ca_mach.shape[0] - 2
     for b in range(b0, b1):
         for l in range(V):
             s = (b - b0) * V + l
+            if X[XS_STATE * NG + s] != ATM_MISS:
+                continue
             a = b * (ROWS * V) + l + A_ROW * V
             ci_f, cj_f = W[a + 9 * V], W[a + 10 * V]
             cj = int(cj_f) if cj_f == cj_f else -1
@@ -678,12 +719,12 @@ def _atm_cells(W, X, b0, b1, ca_mach, ca_alpha, ca_table):
             X[XS_J * NG + s] = j
             X[XS_WY * NG + s] = wy
             X[XS_FY * NG + s] = fy
-            X[XS_FX * NG + s] = 0.0
             X[XS_I * NG + s] = ci_f if ci_f == ci_f else -1.0
             if ci_f == ci_f:
                 i = int(ci_f)
-                c0 = _lerp(ca_table[i, j], ca_table[i, j + 1], wy)
-                c1 = _lerp(ca_table[i + 1, j], ca_table[i + 1, j + 1], wy)
+                t00, t01, t10, t11 = ca_table[i, j], ca_table[i, j + 1], ca_table[i + 1, j], ca_table[i + 1, j + 1]
+                c0 = _lerp(t00, t01, wy)
+                c1 = _lerp(t10, t11, wy)
                 X[XS_C0 * NG + s] = c0
                 X[XS_C1 * NG + s] = c1
                 X[XS_XA * NG + s] = ca_mach[i]
@@ -692,21 +733,78 @@ def _atm_cells(W, X, b0, b1, ca_mach, ca_alpha, ca_table):
                 X[XS_LO * NG + s] = 1.0 if i == 0 else 0.0
                 X[XS_HI * NG + s] = 1.0 if i == last else 0.0
                 X[XS_STATE * NG + s] = ATM_ACTIVE
+                X[XS_KI * NG + s] = ci_f
+                X[XS_KJ * NG + s] = j
+                X[XS_T00 * NG + s] = t00
+                X[XS_T01 * NG + s] = t01
+                X[XS_T10 * NG + s] = t10
+                X[XS_T11 * NG + s] = t11
+                X[XS_YA * NG + s] = ca_alpha[j]
+                X[XS_YB * NG + s] = ca_alpha[j + 1]
             else:
-                X[XS_STATE * NG + s] = ATM_FALLBACK
+                X[XS_STATE * NG + s] = ATM_ACTIVE  # the cell of the guess: _atm_relocate
+    return n_check
 
 
 @njit(forceinline=True)
-def _atm_iterate(X, n, cfg):
-    """Pass 2 (vector code): atm_step's Mach iteration for lanes [0, n) in their cells; a lane
-    whose iterate leaves its cell stops as ATM_FALLBACK."""
+def _in_cell(M, xa, xb, at_lo, at_hi):
+    """Whether ``locate_from`` returns the cell [xa, xb) for M: inside it, or clamped beyond
+    an end cell of the table (``at_lo`` / ``at_hi``: the cell is the first / the last)."""
+    return (xa <= M and M < xb) or (at_lo and M < xa) or (at_hi and M >= xb)
+
+
+@njit(forceinline=True)
+def _atm_relocate(X, n, ca_mach, ca_table):
+    """(scalar) Every active lane of [0, n) whose Mach iterate lies outside its C_A cell (or
+    that has none, cell -1) moves to the cell ``locate_from`` finds for that Mach, at the same
+    alpha_T weight: what atm_step's iteration does at each of its steps. A NaN iterate has no
+    cell: ATM_FALLBACK. Returns the number of lanes that went there."""
+    NG = GROUP_LANES
+    last = ca_mach.shape[0] - 2
+    n_fallback = 0
+    for s in range(n):
+        if X[XS_STATE * NG + s] != ATM_ACTIVE:
+            continue
+        M = X[XS_M * NG + s]
+        i_prev = int(X[XS_I * NG + s])
+        if i_prev >= 0 and _in_cell(M, X[XS_XA * NG + s], X[XS_XB * NG + s], X[XS_LO * NG + s] != 0.0,
+                                    X[XS_HI * NG + s] != 0.0):
+            continue
+        if M != M:
+            X[XS_STATE * NG + s] = ATM_FALLBACK
+            n_fallback += 1
+            continue
+        i, _, _ = locate_from(ca_mach, M, i_prev)
+        j = int(X[XS_J * NG + s])
+        wy = X[XS_WY * NG + s]
+        c0 = _lerp(ca_table[i, j], ca_table[i, j + 1], wy)
+        c1 = _lerp(ca_table[i + 1, j], ca_table[i + 1, j + 1], wy)
+        X[XS_C0 * NG + s] = c0
+        X[XS_C1 * NG + s] = c1
+        X[XS_XA * NG + s] = ca_mach[i]
+        X[XS_XB * NG + s] = ca_mach[i + 1]
+        X[XS_DCA * NG + s] = (c1 - c0) / (ca_mach[i + 1] - ca_mach[i])
+        X[XS_LO * NG + s] = 1.0 if i == 0 else 0.0
+        X[XS_HI * NG + s] = 1.0 if i == last else 0.0
+        X[XS_I * NG + s] = i
+    return n_fallback
+
+
+@njit(forceinline=True)
+def _atm_iterate(X, n, cfg, ca_mach, ca_table):
+    """Pass 2 (vector code): atm_step's Mach iteration for lanes [0, n), each in its C_A cell;
+    after an iteration in which an iterate left its cell, :func:`_atm_relocate` moves it. A
+    lane without a cell (NaN iterate) stops as ATM_FALLBACK. Returns the number of those."""
     NG = GROUP_LANES
     tol = cfg[CFG_TOL]
     max_iter = int(cfg[CFG_MAX_ITER])
+    m_lo, m_hi, rel_lo, rel_hi = cfg[CFG_SIG_MACH_LO], cfg[CFG_SIG_MACH_HI], cfg[CFG_SIG_REL_LO], cfg[CFG_SIG_REL_HI]
+    n_fallback = 0
     it = 0
     while it < max_iter:
         it += 1
         n_active = 0
+        n_move = 0
         for s in range(n):
             state = _ld(X, XS_STATE * NG + s)
             M = _ld(X, XS_M * NG + s)
@@ -716,14 +814,16 @@ def _atm_iterate(X, n, cfg):
             c1 = _ld(X, XS_C1 * NG + s)
             disp = _ld(X, XS_DISP * NG + s)
             # locate_from's (weight, flag) in this cell: inside, or clamped at a table end
+            at_lo = _ld(X, XS_LO * NG + s) != 0.0
+            at_hi = _ld(X, XS_HI * NG + s) != 0.0
             inside = xa <= M and M < xb
-            lo = _ld(X, XS_LO * NG + s) != 0.0 and M < xa
-            hi = _ld(X, XS_HI * NG + s) != 0.0 and M >= xb
+            lo = at_lo and M < xa
+            hi = at_hi and M >= xb
             fx = lo or (hi and M > xb)
             wx = 0.0 if lo else (1.0 if hi else (M - xa) / (xb - xa))
             ca = (1.0 - wx) * c0 + wx * c1
             dca = 0.0 if fx else _ld(X, XS_DCA * NG + s)
-            sig, dsig = sigma_ca_slope(M, cfg)
+            sig, dsig = sigma_slope(M, m_lo, m_hi, rel_lo, rel_hi)
             dca_d = dca * (1.0 + sig * disp) + dsig * ca * disp
             ca_d = ca + sig * ca * disp
             dispersed = _ld(X, XS_DISPERSED * NG + s) != 0.0
@@ -748,9 +848,15 @@ def _atm_iterate(X, n, cfg):
             _st(X, XS_RHO * NG + s, rho if upd else _ld(X, XS_RHO * NG + s))
             _st(X, XS_CA * NG + s, ca if upd else _ld(X, XS_CA * NG + s))
             _st(X, XS_FX * NG + s, (1.0 if fx else 0.0) if upd else _ld(X, XS_FX * NG + s))
-            n_active += 1 if (upd and ok and not conv) else 0
+            go_on = upd and ok and not conv
+            n_active += 1 if go_on else 0
+            n_move += 1 if (go_on and not _in_cell(M_out, xa, xb, at_lo, at_hi)) else 0
+            n_fallback += 1 if (active and not in_cell) else 0
         if n_active == 0:
             break
+        if n_move:
+            n_fallback += _atm_relocate(X, n, ca_mach, ca_table)
+    return n_fallback
 
 
 @njit(forceinline=True)
@@ -774,17 +880,11 @@ def _atm_fallback(X, n, cfg, ca_mach, ca_table):
 
 
 @njit(forceinline=True)
-def _blk_atm(W, X, b0, b1, cur, t, first, im, lev, LEVER, cb, cfg, mass_t, mass_kg, ca_mach,
-             ca_alpha, ca_table):
-    """The atmosphere update of blocks [b0, b1) at one node: the passes above, then (pass 3b,
-    vector code) T = P M / (rho R), q = rho V^2 / 2, the stores and the status counts."""
+def _atm_store(W, X, b0, b1, cfg):
+    """Pass 3b (vector code): T = P M / (rho R), q = rho V^2 / 2, the lanes' atmosphere state
+    into W and the status counts."""
     V = LANES
     NG = GROUP_LANES
-    n = (b1 - b0) * V
-    _atm_flow(W, X, b0, b1, cur, t, first, im, mass_at(t, mass_t, mass_kg), lev, LEVER, cb, cfg)
-    _atm_cells(W, X, b0, b1, ca_mach, ca_alpha, ca_table)
-    _atm_iterate(X, n, cfg)
-    _atm_fallback(X, n, cfg, ca_mach, ca_table)
     mm, ru = cfg[CFG_MOLAR_MASS], cfg[CFG_GAS_CONSTANT]
     for b in range(b0, b1):
         for l in range(V):
@@ -810,6 +910,21 @@ def _blk_atm(W, X, b0, b1, cur, t, first, im, lev, LEVER, cb, cfg, mass_t, mass_
             _st(X, c + NG, _ld(X, c + NG) + (1.0 if state == ATM_ACTIVE else 0.0))
             _st(X, c + 2 * NG, _ld(X, c + 2 * NG) + oot)
             _st(X, c + 3 * NG, _ld(X, c + 3 * NG) + (1.0 if state == ATM_INVALID else 0.0))
+
+
+@njit(forceinline=True)
+def _blk_atm(W, X, b0, b1, cur, t, first, im, lev, LEVER, cb, cfg, mass_t, mass_kg, ca_mach,
+             ca_alpha, ca_table):
+    """The atmosphere update of blocks [b0, b1) at one node: the passes above."""
+    n = (b1 - b0) * LANES
+    _atm_flow(W, X, b0, b1, cur, t, first, im, mass_at(t, mass_t, mass_kg), lev, LEVER, cb, cfg)
+    n_fallback = 0
+    if _atm_cells(W, X, b0, b1, ca_mach, ca_alpha, ca_table):
+        n_fallback += _atm_relocate(X, n, ca_mach, ca_table)
+    n_fallback += _atm_iterate(X, n, cfg, ca_mach, ca_table)
+    if n_fallback:
+        _atm_fallback(X, n, cfg, ca_mach, ca_table)
+    _atm_store(W, X, b0, b1, cfg)
 
 
 @njit
@@ -855,6 +970,7 @@ def _blocks_impl(node_imu, node_time, seg_nodes, seg_h, seg_corr, x0, coef, C, l
     n_blocks = x0.shape[0] // V
     W = np.empty(n_blocks * ROWS * V)
     X = np.zeros(N_XS * GROUP_LANES)  # atmosphere scratch of one group
+    X[XS_KI * GROUP_LANES:(XS_KI + 1) * GROUP_LANES] = math.nan  # no cell held yet
     cb = _cb_tuple(cb_m)
     lev = (lev_a[0], lev_a[1], lev_a[2])
     n_out = out_nodes.shape[0]
