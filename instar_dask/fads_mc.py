@@ -3,7 +3,7 @@ estimator run once per valid case of the final landing-site iteration, with that
 planet-relative speed, hydrostatic pressure and temperature and its own dispersed Cp tables
 (``cases/cp_seed``), so the FADS solutions are themselves Monte Carlo dispersed. The INSTAR
 quantities at the 8 Hz MEADS tags come from integrating each case's realised parameters again
-(bit for bit its stored trajectory), not from the 1 s profiles; optionally each case also
+up to the last tag (bit for bit its stored trajectory), not from the 1 s profiles; optionally each case also
 redraws the pressure noise (``[fads] noise_dispersion``). The results never feed back into the
 trajectory.
 
@@ -13,7 +13,8 @@ Store layout (root group ``fads``): ``fads/cases`` (``fcase``, ``obs_time``) per
 statistics over the cases at each observation time (``stat``, ``time``) and the estimator's own
 mean 1-sigma (``time``) beside them. ``C_A,MEADS = -m a_x / (S q_MEADS)`` uses the case's own
 ``m a_x / S = -q_IMU C~_A`` (eq. 4.9 inverted: the product does not depend on the C_A
-dispersion), so it is independent of the CFD C_A.
+dispersion), so it is independent of the CFD C_A. The ``fads`` attrs time the stage: ``wall_s``
+from its start to the statistics written, ``tasks_wall_s`` and ``cpu_s`` its estimator tasks.
 """
 
 from __future__ import annotations
@@ -151,7 +152,7 @@ def summarise(store, n_cases: int) -> xr.Dataset:  # noqa: F821
     """(stat, time) statistics over the cases of every output, and the mean estimator 1-sigma."""
     import xarray as xr
 
-    g = xr.open_zarr(store.cube, group="fads/cases", consolidated=False)
+    g = xr.open_zarr(store.cube, group="fads/cases", consolidated=False, chunks=None)
     t = np.asarray(g["obs_time"].values)
     ok = np.asarray(g["status"].values) == 0
     out = {}
@@ -198,6 +199,7 @@ def run_stage(store, plan, k: int, gauss, client, log) -> None:
     from instar_dask.fads import FadsResult, prepare_meads, summary_table
     from instar_dask.store import iteration_group
 
+    t_stage = time.perf_counter()
     cfg = plan.lc.config.fads
     s = settings_from_config(cfg, plan.lc.config.dispersions)
     tree = plan.tree
@@ -207,7 +209,7 @@ def run_stage(store, plan, k: int, gauss, client, log) -> None:
         raise ConfigError(f"fads.enabled: the flight {plan.flight_path} has no MEADS data (meads_time, "
                           "meads_pressure); switch [fads] off")
     g = iteration_group(k)
-    summ = xr.open_zarr(store.cube, group=f"{g}/summary", consolidated=False)
+    summ = xr.open_zarr(store.cube, group=f"{g}/summary", consolidated=False, chunks=None)
     obs = prepare_meads(tree["meads_time"].values, tree["meads_pressure"].values, qbar_time=summ["time"].values,
                         qbar=summ["dynamic_pressure"].sel(stat="mean").values, settings=s)
     c = store.read_cases(k, ["valid", "params"] + (["cp_seed"] if plan.lc.config.dispersions.cp else []))
@@ -227,15 +229,15 @@ def run_stage(store, plan, k: int, gauss, client, log) -> None:
                              cases[i:i + B], None if seeds is None else seeds[i:i + B], obs.time, obs.pressure,
                              sigma, spec, params[i:i + B], s, noise_seed, pure=False) for i in range(0, n, B)]
     res = client.gather(futures)
-    wall = time.perf_counter() - t0
+    tasks_wall = time.perf_counter() - t0
     ds = summarise(store, n)
-    ds.attrs.update({"iteration": k, "wall_s": wall, "cpu_s": float(sum(r["cpu_s"] for r in res)),
+    ds.attrs.update({"iteration": k, "tasks_wall_s": tasks_wall, "cpu_s": float(sum(r["cpu_s"] for r in res)),
                      "observations": int(obs.time.size), "qbar_threshold_pa": s.qbar_threshold_pa,
                      "noise_mode": s.noise_mode, "noise_dispersion": int(cfg.noise_dispersion),
                      "cp_rel_3sigma": s.cp_rel_3sigma, "cp_common_rel_3sigma": s.cp_common_rel_3sigma, "mach_mode": s.mach_mode, "outer_mode": s.outer_mode})
     # Table 4.6 form for the first case (its consider sigma at the first observation time)
     fc = {v: np.asarray(a.values) for v, a in
-          xr.open_zarr(store.cube, group="fads/cases", consolidated=False).isel(fcase=0).data_vars.items()}
+          xr.open_zarr(store.cube, group="fads/cases", consolidated=False, chunks=None).isel(fcase=0).data_vars.items()}
     x0 = np.asarray(fc["x_start"])
     r0 = FadsResult(time=obs.time, x=np.stack([fc[v] for v in LOCAL], axis=1), mach=fc["mach_meads"],
                     p_consider=np.stack([np.diag(np.r_[fc["sigma_alpha"][j], fc["sigma_beta"][j],
@@ -247,6 +249,8 @@ def run_stage(store, plan, k: int, gauss, client, log) -> None:
     table = summary_table(r0, x0, s)
     ds.attrs["table_4_6"] = table
     ds.attrs["spread_table"] = spread_table(ds)
+    wall = time.perf_counter() - t_stage  # the whole stage: inputs, tasks, statistics, table
+    ds.attrs["wall_s"] = wall
     ds.to_zarr(store.cube, group="fads", mode="a", consolidated=False)  # beside fads/cases
     log(table + "\n\n" + ds.attrs["spread_table"] +
         f"\n(FADS Monte Carlo: {n} cases x {obs.time.size} observation times, {wall:.1f} s, "

@@ -290,7 +290,7 @@ def _attribution(store: RunStore, plan: Plan, k: int, gauss: Gaussian, client, l
     params = c["params"][c["valid"] == 1]
     if params.shape[0] < 2:
         return
-    summ = xr.open_zarr(store.cube, group=f"{iteration_group(k)}/summary_altitude", consolidated=False)
+    summ = xr.open_zarr(store.cube, group=f"{iteration_group(k)}/summary_altitude", consolidated=False, chunks=None)
     total = {q: summ[q].sel(stat="std").values ** 2 for q in attribution.QUANTITIES}
     sources = attribution.active_sources(plan.lc.config.dispersions, plan.param_names)
     spec = plan.specs(store, k, gauss)[0]

@@ -184,7 +184,8 @@ def _pad(a: np.ndarray, kp: int) -> np.ndarray:
 
 def reconstruct_block(imu, initial_state, imu_errors, *, coefficients=None, output_steps=None,
                       schedule: StepSchedule | None = None, atmosphere: AtmosphereSetup | None = None,
-                      atm_params=None, end_time=None, kernel: str = "batched") -> BlockResult:
+                      atm_params=None, end_time=None, kernel: str = "batched",
+                      stop_at_last_output: bool = False) -> BlockResult:
     """Integrate K dispersed cases over the shared IMU record (method.md §4, §5).
 
     Parameters
@@ -203,6 +204,8 @@ def reconstruct_block(imu, initial_state, imu_errors, *, coefficients=None, outp
     end_time : last time of the arc [s after t0] (default: the last IMU sample)
     kernel : "batched" (AoSoA kernel, the fast path) or "reference" (the one-case kernel,
         case by case; bit-identical results, for checks and re-running single cases)
+    stop_at_last_output : end the integration at the last output (the same numbers up to
+        there; ``final_state`` / ``final_time`` are then that output's)
     """
     if kernel not in ("batched", "reference"):
         raise ValueError(f"kernel must be 'batched' or 'reference', got {kernel!r}")
@@ -231,6 +234,10 @@ def reconstruct_block(imu, initial_state, imu_errors, *, coefficients=None, outp
     steps = nav.output_steps(prep.time[prep.first_step:prep.last_step + 1]) + prep.first_step \
         if output_steps is None else np.asarray(output_steps, dtype=np.int64)
     out_nodes, out_steps = nav.steps_to_nodes(nodes["node_step"], nodes["seg_nodes"], steps)
+    final_step = prep.last_step
+    if stop_at_last_output and out_nodes.size:
+        nodes = nav.truncate_nodes(nodes, int(out_nodes[-1]))
+        final_step = int(out_steps[-1])
     kp = -(-K // LANES) * LANES
     x0 = _pad(nav.initial_states(x9), kp)
     coef = _pad(imu_coefficients(p15, prep.imu_to_vehicle), kp)
@@ -255,7 +262,7 @@ def reconstruct_block(imu, initial_state, imu_errors, *, coefficients=None, outp
     n_q = prof.shape[1]
     return BlockResult(
         final_state=final[:K].copy(),
-        final_time=float(prep.time[prep.last_step]),
+        final_time=float(prep.time[final_step]),
         time=prep.time[out_steps],
         step=out_steps,
         profiles=np.ascontiguousarray(prof.transpose(2, 0, 1)[:K]),

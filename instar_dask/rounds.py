@@ -254,8 +254,9 @@ def run_variant_block(spec: BlockSpec, params: np.ndarray, grid: np.ndarray,
     return {q: to_alt(res.quantity(q)) for q in quantities}
 
 
-def _integrate_rows(spec: BlockSpec, params: np.ndarray, output_steps: np.ndarray):
-    """Integrate given parameter rows (n, p) with the atmosphere, output at ``output_steps``."""
+def _integrate_rows(spec: BlockSpec, params: np.ndarray, output_steps: np.ndarray, *, stop: bool = False):
+    """Integrate given parameter rows (n, p) with the atmosphere, output at ``output_steps``
+    (``stop``: no further than the last of them)."""
     from instar_dask.reconstruct import LANES, reconstruct_block
 
     prep, _, atm = worker_context(spec.inputs)
@@ -263,7 +264,8 @@ def _integrate_rows(spec: BlockSpec, params: np.ndarray, output_steps: np.ndarra
     atm_par = atmosphere_params(spec.extras, spec.atm_base, params[:, 24:])
     return reconstruct_block(prep, params[:, :9], params[:, 9:24], coefficients=spec.coefficients,
                              output_steps=output_steps, atmosphere=atm, atm_params=atm_par,
-                             kernel="reference" if params.shape[0] <= LANES // 2 else "batched")
+                             kernel="reference" if params.shape[0] <= LANES // 2 else "batched",
+                             stop_at_last_output=stop)
 
 
 def quantities_at_times(spec: BlockSpec, params: np.ndarray, times: np.ndarray, quantities) -> dict:
@@ -276,5 +278,5 @@ def quantities_at_times(spec: BlockSpec, params: np.ndarray, times: np.ndarray, 
     t = np.asarray(times, float)
     g = prep.time[prep.first_step:prep.last_step + 1]
     i = np.clip(np.searchsorted(g, t, side="right") - 1, 0, g.size - 2)
-    res = _integrate_rows(spec, params, np.unique(np.concatenate([i, i + 1])) + prep.first_step)
+    res = _integrate_rows(spec, params, np.unique(np.concatenate([i, i + 1])) + prep.first_step, stop=True)
     return {q: np.stack([np.interp(t, res.time, row) for row in res.quantity(q)]) for q in quantities}

@@ -122,6 +122,29 @@ def test_atmosphere_window_through_the_driver(msl):
         reconstruct_block(imu, x9, p15, atmosphere=setup)
 
 
+def test_stopping_at_the_last_output_gives_the_same_numbers(msl):
+    """stop_at_last_output ends the arc at the last output, with the coarse coast step's
+    restart inside it and the atmosphere window cut short; both kernels."""
+    imu = short_imu(n=2401)
+    x9, p15 = cases(msl, 20)
+    setup = AtmosphereSetup(window_s=(-2.0, 8.0), ca_mach=np.array([1.0, 20.0, 50.0]),
+                            ca_alpha_total=np.array([0.0, 0.5, math.pi]), ca_table=np.full((3, 3), 1.6),
+                            mass_time_s=np.array([0.0]), mass_kg=np.array([3000.0]), reference_area_m2=16.0)
+    par = atmosphere_params(np.full(20, 5.0))
+    prep = prepare_imu(imu, StepSchedule(coast_window_s=(-10.0, -4.0), coarse_factor=5))
+    steps = np.array([200, 1000, 1603, 1604])  # the last at t = -1.98 s, 0.02 s into the window
+    full = reconstruct_block(prep, x9, p15, output_steps=steps, atmosphere=setup, atm_params=par)
+    for kernel in ("batched", "reference"):
+        cut = reconstruct_block(prep, x9, p15, output_steps=steps, atmosphere=setup, atm_params=par,
+                                kernel=kernel, stop_at_last_output=True)
+        assert np.array_equal(bits(cut.profiles), bits(full.profiles))
+        assert np.array_equal(bits(cut.final_state), bits(full.profiles[:, -1, :10]))
+        assert cut.final_time == pytest.approx(prep.time[1604]) and full.final_time == pytest.approx(prep.time[-1])
+        assert np.all(cut.status[:, STATUS_NAMES.index("atm_steps")] == 5)
+    with pytest.raises(ValueError, match="last_node"):
+        nav.truncate_nodes(prep.nodes, 10**7)
+
+
 def test_prepared_imu_is_reusable_and_inputs_are_checked(msl):
     imu = short_imu()
     prep = prepare_imu(imu, StepSchedule(4, (-10.0, -2.0)))

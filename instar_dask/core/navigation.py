@@ -1398,6 +1398,20 @@ def prepare_nodes(time, specific_force, body_rate, dt, segments, factors, *, rat
                 C=C)
 
 
+def truncate_nodes(nodes, last_node):
+    """The nodes of :func:`prepare_nodes` with the schedule ending at node ``last_node``: the
+    kernels then integrate the same steps up to it and stop there (the final state is the
+    state at that node)."""
+    seg = np.asarray(nodes["seg_nodes"])
+    if not 0 <= last_node <= seg[-1, 1]:
+        raise ValueError(f"last_node must be in [0, {seg[-1, 1]}], got {last_node}")
+    keep = int(np.searchsorted(seg[:, 0], last_node, side="right"))
+    seg = seg[:keep].copy()
+    seg[-1, 1] = min(seg[-1, 1], last_node)
+    return nodes | dict(seg_nodes=seg, seg_h=np.ascontiguousarray(nodes["seg_h"][:keep]),
+                        seg_corr=np.ascontiguousarray(nodes["seg_corr"][:keep]))
+
+
 def output_steps(time_grid, cadence_s=1.0, extra_times=(), *, include_ends=True):
     """Sorted unique IMU grid indices for the outputs: every ``cadence_s`` seconds (on whole
     multiples of the cadence, e.g. 1 Hz at integer seconds), each of ``extra_times`` snapped to
