@@ -626,9 +626,12 @@ XS_STATE, XS_RHO, XS_CA, XS_V, XS_G, XS_H, XS_AT, XS_J, XS_FY, XS_FX, XS_DISPERS
 XS_LO, XS_HI = 21, 22  # the cell is the table's first / last
 XS_M0, XS_WY, XS_I = 23, 24, 25  # the Mach guess, the alpha_T weight, the Mach cell (-1: none)
 XS_CNT = 26  # 4 rows: the group's ATM_STATUS_NAMES counts, flushed to ``status`` at its end
-# the C_A cell (i, j) whose values a lane holds (NaN: none), its 4 table values, alpha_T nodes
-XS_KI, XS_KJ, XS_T00, XS_T01, XS_T10, XS_T11, XS_YA, XS_YB = range(30, 38)
-N_XS = 38
+# the C_A table values a lane holds (_atm_hold): Mach cell KI (NaN: none) by the alpha_T cells
+# KJ - 1, KJ, KJ + 1, i.e. the 4 alpha_T nodes from KJ - 1 and the table rows KI, KI + 1 there
+XS_KI, XS_KJ = 30, 31
+XS_Y = 32  # 4 rows: alpha_T nodes KJ - 1 .. KJ + 2 (an end node repeated at a table end)
+XS_TA, XS_TB = 36, 40  # 4 rows each: table rows KI and KI + 1 at those nodes
+N_XS = 44
 GROUP_LANES = GROUP_BLOCKS * LANES
 ATM_ACTIVE, ATM_CONVERGED, ATM_INVALID, ATM_FALLBACK = 0.0, 1.0, 2.0, 3.0  # XS_STATE values
 ATM_MISS = 4.0  # pass 1b: the lane's held cell is not this node's
@@ -670,12 +673,32 @@ def _atm_flow(W, X, b0, b1, cur, t, first, im, mb, lev, LEVER, cb, cfg):
 
 
 @njit(forceinline=True)
+def _atm_hold(X, s, i, jc, ca_mach, ca_alpha, ca_table):
+    """(scalar) Lane s holds Mach cell i of the C_A table by the alpha_T cells around jc."""
+    NG = GROUP_LANES
+    jm = jc - 1 if jc > 0 else jc
+    jp = jc + 2 if jc + 2 < ca_alpha.shape[0] else jc + 1
+    nodes = (jm, jc, jc + 1, jp)
+    for q in range(4):
+        X[(XS_Y + q) * NG + s] = ca_alpha[nodes[q]]
+        X[(XS_TA + q) * NG + s] = ca_table[i, nodes[q]]
+        X[(XS_TB + q) * NG + s] = ca_table[i + 1, nodes[q]]
+    X[XS_KI * NG + s] = i
+    X[XS_KJ * NG + s] = jc
+    X[XS_XA * NG + s] = ca_mach[i]
+    X[XS_XB * NG + s] = ca_mach[i + 1]
+    X[XS_LO * NG + s] = 1.0 if i == 0 else 0.0
+    X[XS_HI * NG + s] = 1.0 if i == ca_mach.shape[0] - 2 else 0.0
+
+
+@njit(forceinline=True)
 def _atm_cells(W, X, b0, b1, ca_mach, ca_alpha, ca_table):
-    """Pass 1b: the alpha_T cell, and the C_A cell of the last node at this alpha_T (Mach cell
-    -1 where there is none). Vector code for the lanes still in the cell they hold (the last
-    node's, alpha_T strictly inside it: ``locate_from`` returns that cell and the same
-    weight); the others (scalar) search and hold their new cell. Returns the number of lanes
-    whose Mach guess may lie outside their cell (then :func:`_atm_relocate`)."""
+    """Pass 1b: the alpha_T cell and the C_A values of the lane's Mach cell there. Vector code
+    for the lanes whose alpha_T lies strictly inside the three alpha_T cells they hold (the
+    cell ``locate_from`` returns, and its weight, picked from them); the others (scalar)
+    search from the last node's cells and hold the new ones (Mach cell -1 where there is
+    none). Returns the number of lanes whose Mach guess may lie outside their cell (then
+    :func:`_atm_relocate`)."""
     V = LANES
     NG = GROUP_LANES
     n_miss = 0
@@ -683,30 +706,39 @@ def _atm_cells(W, X, b0, b1, ca_mach, ca_alpha, ca_table):
     for b in range(b0, b1):
         for l in range(V):
             s = (b - b0) * V + l
-            a = b * (ROWS * V) + l + A_ROW * V
-            ci_f, cj_f = _ld(W, a + 9 * V), _ld(W, a + 10 * V)
             at = _ld(X, XS_AT * NG + s)
-            ya, yb = _ld(X, XS_YA * NG + s), _ld(X, XS_YB * NG + s)
-            hit = (ci_f == _ld(X, XS_KI * NG + s)) & (cj_f == _ld(X, XS_KJ * NG + s)) & (ya <= at) & (at < yb)
+            ki = _ld(X, XS_KI * NG + s)
+            y_m, y_0, y_1, y_2 = (_ld(X, XS_Y * NG + s), _ld(X, (XS_Y + 1) * NG + s), _ld(X, (XS_Y + 2) * NG + s),
+                                  _ld(X, (XS_Y + 3) * NG + s))
+            hit = (ki == ki) & (y_m <= at) & (at < y_2)
+            below = at < y_0
+            above = at >= y_1
+            # the held cell: KJ - 1 (nodes 0, 1), KJ (1, 2) or KJ + 1 (2, 3)
+            ya = y_m if below else (y_1 if above else y_0)
+            yb = y_0 if below else (y_2 if above else y_1)
+            ta0, ta1, ta2, ta3 = (_ld(X, XS_TA * NG + s), _ld(X, (XS_TA + 1) * NG + s), _ld(X, (XS_TA + 2) * NG + s),
+                                  _ld(X, (XS_TA + 3) * NG + s))
+            tb0, tb1, tb2, tb3 = (_ld(X, XS_TB * NG + s), _ld(X, (XS_TB + 1) * NG + s), _ld(X, (XS_TB + 2) * NG + s),
+                                  _ld(X, (XS_TB + 3) * NG + s))
             wy = (at - ya) / (yb - ya)
-            c0 = _lerp(_ld(X, XS_T00 * NG + s), _ld(X, XS_T01 * NG + s), wy)
-            c1 = _lerp(_ld(X, XS_T10 * NG + s), _ld(X, XS_T11 * NG + s), wy)
-            _st(X, XS_J * NG + s, cj_f)
+            c0 = _lerp(ta0 if below else (ta2 if above else ta1), ta1 if below else (ta3 if above else ta2), wy)
+            c1 = _lerp(tb0 if below else (tb2 if above else tb1), tb1 if below else (tb3 if above else tb2), wy)
+            xa, xb = _ld(X, XS_XA * NG + s), _ld(X, XS_XB * NG + s)
+            _st(X, XS_J * NG + s, _ld(X, XS_KJ * NG + s) + (-1.0 if below else (1.0 if above else 0.0)))
             _st(X, XS_WY * NG + s, wy)
             _st(X, XS_FY * NG + s, 0.0)
             _st(X, XS_FX * NG + s, 0.0)
-            _st(X, XS_I * NG + s, ci_f)
+            _st(X, XS_I * NG + s, ki)
             _st(X, XS_C0 * NG + s, c0)
             _st(X, XS_C1 * NG + s, c1)
-            _st(X, XS_DCA * NG + s, (c1 - c0) / (_ld(X, XS_XB * NG + s) - _ld(X, XS_XA * NG + s)))
+            _st(X, XS_DCA * NG + s, (c1 - c0) / (xb - xa))
             _st(X, XS_STATE * NG + s, ATM_ACTIVE if hit else ATM_MISS)
             n_miss += 0 if hit else 1
-            ok = hit and _in_cell(_ld(X, XS_M * NG + s), _ld(X, XS_XA * NG + s), _ld(X, XS_XB * NG + s),
-                                  _ld(X, XS_LO * NG + s) != 0.0, _ld(X, XS_HI * NG + s) != 0.0)
+            ok = hit and _in_cell(_ld(X, XS_M * NG + s), xa, xb, _ld(X, XS_LO * NG + s) != 0.0,
+                                  _ld(X, XS_HI * NG + s) != 0.0)
             n_check += 0 if ok else 1
     if n_miss == 0:
         return n_check
-    last = ca_mach.shape[0] - 2
     for b in range(b0, b1):
         for l in range(V):
             s = (b - b0) * V + l
@@ -719,30 +751,20 @@ def _atm_cells(W, X, b0, b1, ca_mach, ca_alpha, ca_table):
             X[XS_J * NG + s] = j
             X[XS_WY * NG + s] = wy
             X[XS_FY * NG + s] = fy
-            X[XS_I * NG + s] = ci_f if ci_f == ci_f else -1.0
+            X[XS_STATE * NG + s] = ATM_ACTIVE
             if ci_f == ci_f:
                 i = int(ci_f)
-                t00, t01, t10, t11 = ca_table[i, j], ca_table[i, j + 1], ca_table[i + 1, j], ca_table[i + 1, j + 1]
-                c0 = _lerp(t00, t01, wy)
-                c1 = _lerp(t10, t11, wy)
+                _atm_hold(X, s, i, j, ca_mach, ca_alpha, ca_table)
+                c0 = _lerp(ca_table[i, j], ca_table[i, j + 1], wy)
+                c1 = _lerp(ca_table[i + 1, j], ca_table[i + 1, j + 1], wy)
                 X[XS_C0 * NG + s] = c0
                 X[XS_C1 * NG + s] = c1
-                X[XS_XA * NG + s] = ca_mach[i]
-                X[XS_XB * NG + s] = ca_mach[i + 1]
                 X[XS_DCA * NG + s] = (c1 - c0) / (ca_mach[i + 1] - ca_mach[i])
-                X[XS_LO * NG + s] = 1.0 if i == 0 else 0.0
-                X[XS_HI * NG + s] = 1.0 if i == last else 0.0
-                X[XS_STATE * NG + s] = ATM_ACTIVE
-                X[XS_KI * NG + s] = ci_f
+                X[XS_I * NG + s] = i
+            else:  # no cell yet: _atm_relocate finds the guess's
+                X[XS_I * NG + s] = -1.0
+                X[XS_KI * NG + s] = math.nan
                 X[XS_KJ * NG + s] = j
-                X[XS_T00 * NG + s] = t00
-                X[XS_T01 * NG + s] = t01
-                X[XS_T10 * NG + s] = t10
-                X[XS_T11 * NG + s] = t11
-                X[XS_YA * NG + s] = ca_alpha[j]
-                X[XS_YB * NG + s] = ca_alpha[j + 1]
-            else:
-                X[XS_STATE * NG + s] = ATM_ACTIVE  # the cell of the guess: _atm_relocate
     return n_check
 
 
@@ -754,13 +776,13 @@ def _in_cell(M, xa, xb, at_lo, at_hi):
 
 
 @njit(forceinline=True)
-def _atm_relocate(X, n, ca_mach, ca_table):
+def _atm_relocate(X, n, ca_mach, ca_alpha, ca_table):
     """(scalar) Every active lane of [0, n) whose Mach iterate lies outside its C_A cell (or
     that has none, cell -1) moves to the cell ``locate_from`` finds for that Mach, at the same
-    alpha_T weight: what atm_step's iteration does at each of its steps. A NaN iterate has no
+    alpha_T weight, and holds it: what atm_step's iteration does at each of its steps. A NaN
+    iterate has no
     cell: ATM_FALLBACK. Returns the number of lanes that went there."""
     NG = GROUP_LANES
-    last = ca_mach.shape[0] - 2
     n_fallback = 0
     for s in range(n):
         if X[XS_STATE * NG + s] != ATM_ACTIVE:
@@ -777,21 +799,18 @@ def _atm_relocate(X, n, ca_mach, ca_table):
         i, _, _ = locate_from(ca_mach, M, i_prev)
         j = int(X[XS_J * NG + s])
         wy = X[XS_WY * NG + s]
+        _atm_hold(X, s, i, int(X[XS_KJ * NG + s]), ca_mach, ca_alpha, ca_table)
         c0 = _lerp(ca_table[i, j], ca_table[i, j + 1], wy)
         c1 = _lerp(ca_table[i + 1, j], ca_table[i + 1, j + 1], wy)
         X[XS_C0 * NG + s] = c0
         X[XS_C1 * NG + s] = c1
-        X[XS_XA * NG + s] = ca_mach[i]
-        X[XS_XB * NG + s] = ca_mach[i + 1]
         X[XS_DCA * NG + s] = (c1 - c0) / (ca_mach[i + 1] - ca_mach[i])
-        X[XS_LO * NG + s] = 1.0 if i == 0 else 0.0
-        X[XS_HI * NG + s] = 1.0 if i == last else 0.0
         X[XS_I * NG + s] = i
     return n_fallback
 
 
 @njit(forceinline=True)
-def _atm_iterate(X, n, cfg, ca_mach, ca_table):
+def _atm_iterate(X, n, cfg, ca_mach, ca_alpha, ca_table):
     """Pass 2 (vector code): atm_step's Mach iteration for lanes [0, n), each in its C_A cell;
     after an iteration in which an iterate left its cell, :func:`_atm_relocate` moves it. A
     lane without a cell (NaN iterate) stops as ATM_FALLBACK. Returns the number of those."""
@@ -855,7 +874,7 @@ def _atm_iterate(X, n, cfg, ca_mach, ca_table):
         if n_active == 0:
             break
         if n_move:
-            n_fallback += _atm_relocate(X, n, ca_mach, ca_table)
+            n_fallback += _atm_relocate(X, n, ca_mach, ca_alpha, ca_table)
     return n_fallback
 
 
@@ -920,8 +939,8 @@ def _blk_atm(W, X, b0, b1, cur, t, first, im, lev, LEVER, cb, cfg, mass_t, mass_
     _atm_flow(W, X, b0, b1, cur, t, first, im, mass_at(t, mass_t, mass_kg), lev, LEVER, cb, cfg)
     n_fallback = 0
     if _atm_cells(W, X, b0, b1, ca_mach, ca_alpha, ca_table):
-        n_fallback += _atm_relocate(X, n, ca_mach, ca_table)
-    n_fallback += _atm_iterate(X, n, cfg, ca_mach, ca_table)
+        n_fallback += _atm_relocate(X, n, ca_mach, ca_alpha, ca_table)
+    n_fallback += _atm_iterate(X, n, cfg, ca_mach, ca_alpha, ca_table)
     if n_fallback:
         _atm_fallback(X, n, cfg, ca_mach, ca_table)
     _atm_store(W, X, b0, b1, cfg)
