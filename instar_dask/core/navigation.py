@@ -780,8 +780,7 @@ def _atm_relocate(X, n, ca_mach, ca_alpha, ca_table):
     """(scalar) Every active lane of [0, n) whose Mach iterate lies outside its C_A cell (or
     that has none, cell -1) moves to the cell ``locate_from`` finds for that Mach, at the same
     alpha_T weight, and holds it: what atm_step's iteration does at each of its steps. A NaN
-    iterate has no
-    cell: ATM_FALLBACK. Returns the number of lanes that went there."""
+    iterate has no cell: ATM_FALLBACK. Returns the number of lanes that went there."""
     NG = GROUP_LANES
     n_fallback = 0
     for s in range(n):
