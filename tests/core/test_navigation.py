@@ -341,11 +341,15 @@ def test_batched_equals_one_case_with_a_lever_arm(msl):
     assert_batched_equals_one_case(nodes, x0, coef, every_node(nodes)[::50], lever=np.array([0.1, -0.2, 0.5]))
 
 
-def test_batched_atmosphere_equals_one_case_bit_for_bit(msl):
+@pytest.mark.parametrize("alpha_deg", [(0.0, 5.0, 12.0, 20.0, 90.0, 180.0), tuple(np.arange(14.0, 17.501, 0.05))],
+                         ids=["coarse", "fine"])
+def test_batched_atmosphere_equals_one_case_bit_for_bit(msl, alpha_deg):
     """The batched kernel's atmosphere (all lanes' Mach iterations side by side in their C_A
-    cells, a lane that leaves its cell redone alone) = the one-case kernel's, bit for bit:
-    dispersed and undispersed cases, Mach crossing every cell, clamped below and above the
-    table, steps with a_x >= 0 (invalid), a mass step."""
+    cells, a lane whose iterate leaves its cell moved alone) = the one-case kernel's, bit for
+    bit: dispersed and undispersed cases, Mach crossing every cell, clamped below and above the
+    table, steps with a_x >= 0 (invalid), a mass step. The fine alpha_T grid (0.05 deg inside
+    the 13.4-18.2 deg the cases fly) has alpha_T cross a cell every few nodes, past the three
+    cells a lane holds, and clamp at both ends of the axis."""
     n = 2401
     t = -10.0 + DT * np.arange(n)
     rng = np.random.default_rng(3)
@@ -356,7 +360,7 @@ def test_batched_atmosphere_equals_one_case_bit_for_bit(msl):
     k = 21
     x0, coef = dispersed_cases(msl, k)
     mach = np.array([0.5, 2.0, 5.0, 8.0, 10.0, 11.0, 12.0, 14.0, 16.0])
-    alpha = np.radians([0.0, 5.0, 12.0, 20.0, 90.0, 180.0])
+    alpha = np.radians(alpha_deg)
     table = 1.4 + 0.05 * np.sin(mach)[:, None] + 0.1 * np.cos(alpha)[None, :] ** 2
     mass = (np.array([-10.0, 0.0, 0.0, 5.0]), np.array([3150.0, 3150.0, 3000.0, 2990.0]))
     win = nav.window_nodes(nodes["node_time"], nodes["seg_nodes"], -8.0, 1.0)
