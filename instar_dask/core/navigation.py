@@ -880,7 +880,7 @@ def _atm_iterate(X, n, cfg, ca_mach, ca_alpha, ca_table):
 @njit(forceinline=True)
 def _atm_fallback(X, n, cfg, ca_mach, ca_table):
     """Pass 3a (scalar): atm_step's own iteration (``mach_iteration``) from the guess, for the
-    lanes in [0, n) that left their cell or had none."""
+    lanes in [0, n) whose iterate had no cell (ATM_FALLBACK: a NaN Mach)."""
     NG = GROUP_LANES
     for s in range(n):
         if X[XS_STATE * NG + s] != ATM_FALLBACK:
