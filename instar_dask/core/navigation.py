@@ -692,6 +692,20 @@ def _atm_hold(X, s, i, jc, ca_mach, ca_alpha, ca_table):
 
 
 @njit(forceinline=True)
+def _atm_enter(X, s, i, j, jc, wy, ca_mach, ca_alpha, ca_table):
+    """(scalar) Lane s enters Mach cell i at alpha_T cell j, weight wy: its C_A values there
+    (atm_step's expressions) and the cell held around alpha_T cell jc (:func:`_atm_hold`)."""
+    NG = GROUP_LANES
+    _atm_hold(X, s, i, jc, ca_mach, ca_alpha, ca_table)
+    c0 = _lerp(ca_table[i, j], ca_table[i, j + 1], wy)
+    c1 = _lerp(ca_table[i + 1, j], ca_table[i + 1, j + 1], wy)
+    X[XS_C0 * NG + s] = c0
+    X[XS_C1 * NG + s] = c1
+    X[XS_DCA * NG + s] = (c1 - c0) / (ca_mach[i + 1] - ca_mach[i])
+    X[XS_I * NG + s] = i
+
+
+@njit(forceinline=True)
 def _atm_cells(W, X, b0, b1, ca_mach, ca_alpha, ca_table):
     """Pass 1b: the alpha_T cell and the C_A values of the lane's Mach cell there. Vector code
     for the lanes whose alpha_T lies strictly inside the three alpha_T cells they hold (the
@@ -753,14 +767,7 @@ def _atm_cells(W, X, b0, b1, ca_mach, ca_alpha, ca_table):
             X[XS_FY * NG + s] = fy
             X[XS_STATE * NG + s] = ATM_ACTIVE
             if ci_f == ci_f:
-                i = int(ci_f)
-                _atm_hold(X, s, i, j, ca_mach, ca_alpha, ca_table)
-                c0 = _lerp(ca_table[i, j], ca_table[i, j + 1], wy)
-                c1 = _lerp(ca_table[i + 1, j], ca_table[i + 1, j + 1], wy)
-                X[XS_C0 * NG + s] = c0
-                X[XS_C1 * NG + s] = c1
-                X[XS_DCA * NG + s] = (c1 - c0) / (ca_mach[i + 1] - ca_mach[i])
-                X[XS_I * NG + s] = i
+                _atm_enter(X, s, int(ci_f), j, j, wy, ca_mach, ca_alpha, ca_table)
             else:  # no cell yet: _atm_relocate finds the guess's
                 X[XS_I * NG + s] = -1.0
                 X[XS_KI * NG + s] = math.nan
@@ -796,15 +803,8 @@ def _atm_relocate(X, n, ca_mach, ca_alpha, ca_table):
             n_fallback += 1
             continue
         i, _, _ = locate_from(ca_mach, M, i_prev)
-        j = int(X[XS_J * NG + s])
-        wy = X[XS_WY * NG + s]
-        _atm_hold(X, s, i, int(X[XS_KJ * NG + s]), ca_mach, ca_alpha, ca_table)
-        c0 = _lerp(ca_table[i, j], ca_table[i, j + 1], wy)
-        c1 = _lerp(ca_table[i + 1, j], ca_table[i + 1, j + 1], wy)
-        X[XS_C0 * NG + s] = c0
-        X[XS_C1 * NG + s] = c1
-        X[XS_DCA * NG + s] = (c1 - c0) / (ca_mach[i + 1] - ca_mach[i])
-        X[XS_I * NG + s] = i
+        _atm_enter(X, s, i, int(X[XS_J * NG + s]), int(X[XS_KJ * NG + s]), X[XS_WY * NG + s], ca_mach,
+                   ca_alpha, ca_table)
     return n_fallback
 
 
