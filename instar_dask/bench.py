@@ -345,7 +345,7 @@ def count_step_flops() -> dict:
     q = rng.normal(size=4)
     q /= np.linalg.norm(q)
     y = tuple(_Flop(x) for x in [3.4e6, 1e5, -1e5, 1e3, -4e3, 10.0, *q])
-    f = tuple(_Flop(x) for x in rng.normal(size=7))
+    f = tuple(_Flop(x) for x in [*rng.normal(size=7), 1.0 / math.hypot(3.4e6, 1e5, 1e5)])
     im = tuple(_Flop(x) for x in rng.normal(size=9))
     y1 = tuple(_Flop(x.v) for x in y)
     y2 = tuple(_Flop(x.v) for x in y)

@@ -17,7 +17,10 @@ dr = r_IMU - r_CM ("the vector from the centre of mass to the IMU", 4.1). dw/dt 
 central differences of the measured rate, mapped by the gyro matrix. Integration: Hamming
 P-E-C-E (``core.integrator``), two RK4 start-up steps, the quaternion renormalised after every
 corrector and RK4 step (the derivative f_{k+1} is taken at the corrected state just before
-the renormalisation). The IMU sample at node k is used for the derivative at node k.
+the renormalisation). The IMU sample at node k is used for the derivative at node k. The
+P-E-C-E step has no division or square root: its gravity takes 1/|r| by a Newton step from
+the last nodes' values and its renormalisation is first order (:func:`_pece`), both exact to
+rounding; the RK4 steps divide.
 
 Step schedule **[choice]**: the default integrates at the IMU step (the dissertation's).
 Optionally a coarser step of ``m`` IMU steps is used in an exo-atmospheric coast window. Its
@@ -84,6 +87,7 @@ from instar_dask.core.fastmath import fma
 from instar_dask.core.frames import wrap_pi
 from instar_dask.core.imu import N_IMU_COEFS, apply_coefficients, apply_gyro_matrix
 from instar_dask.core.integrator import N_COEFS, correct, predict, scaled_coefficients
+from instar_dask.core.memory import align_stack
 from instar_dask.core.memory import load as _ld  # unchecked: offsets are row constants
 from instar_dask.core.memory import store as _st
 from instar_dask.core.rotations import euler321_to_quat
@@ -108,25 +112,24 @@ N_IMU_COLS = 9  # node IMU row: a_meas (3), w_meas (3), dw_meas/dt (3), IMU axes
 LANES = 16
 GROUP_BLOCKS = 2  # blocks integrated together over the whole arc (2 x 12 KB stays in L1)
 Y_ROW = (0, 10, 20)  # three ring-buffer slots of the state (10 rows each)
-F_ROW = (30, 37, 44)  # three slots of the derivative [dv (3), dq (4)]; dr/dt = v is read from y
-C_ROW = 51  # 24 IMU coefficients
-A_ROW = 75  # atmosphere state: P, rho, g, h, Mach, T, qbar, C_A, Mach one node earlier, C_A cell (i, j)
+# three slots of [dv (3), dq (4), 1/|r|] (dr/dt = v is read from y; 1/|r| seeds the gravity)
+F_ROW = (30, 38, 46)
+N_F = 8
+C_ROW = 54  # 24 IMU coefficients
+A_ROW = 78  # atmosphere state: P, rho, g, h, Mach, T, qbar, C_A, Mach one node earlier, C_A cell (i, j)
 N_A = 11
-P_ROW = 86  # 7 atmosphere parameters
-Q0_ROW = 93  # the attitude at the start of the arc (junction corrections)
-ROWS = 97
+P_ROW = 89  # 7 atmosphere parameters
+Q0_ROW = 96  # the attitude at the start of the arc (junction corrections)
+ROWS = 100
 assert A_ROW + N_A <= P_ROW and P_ROW + N_ATM_PARAMS <= Q0_ROW and Q0_ROW + 4 <= ROWS and C_ROW + N_IMU_COEFS == A_ROW
-assert F_ROW[2] + 7 == C_ROW and Y_ROW[2] + 10 == F_ROW[0]
+assert F_ROW[2] + N_F == C_ROW and Y_ROW[2] + 10 == F_ROW[0] and F_ROW[1] == F_ROW[0] + N_F
 
 
 # ---------------------------------------------------------------------------------------------
 # scalar per-case math, shared by both kernels
 @njit(forceinline=True)
-def _grav(rx, ry, rz):
-    """J2 gravity (4.7) at r, with one division (the square root runs beside it)."""
-    r2 = fma(rx, rx, fma(ry, ry, rz * rz))
-    ir2 = 1.0 / r2
-    ir = math.sqrt(r2) * ir2  # 1/r
+def _j2(rx, ry, rz, ir, ir2):
+    """J2 gravity (4.7) at r [m] given ir = 1/|r| and ir2 = 1/|r|^2; m/s^2, M axes."""
     nmu = NEG_MU * ir2 * ir
     k = K_J2 * ir2
     zz = 5.0 * rz * rz * ir2
@@ -134,6 +137,42 @@ def _grav(rx, ry, rz):
     f3 = fma(2.0, k, f1)
     gxy = nmu * f1
     return gxy * rx, gxy * ry, nmu * f3 * rz
+
+
+@njit(forceinline=True)
+def _grav(rx, ry, rz):
+    """J2 gravity (4.7) at r, with one division (the square root runs beside it); the
+    start-up steps' (:func:`_grav_seeded` is the P-E-C-E step's)."""
+    r2 = fma(rx, rx, fma(ry, ry, rz * rz))
+    ir2 = 1.0 / r2
+    return _j2(rx, ry, rz, math.sqrt(r2) * ir2, ir2)
+
+
+@njit(forceinline=True)
+def _inv_r(y):
+    """1/|r| [1/m] of state y as :func:`_grav` computes it: stored with the start-up nodes'
+    derivatives, where the P-E-C-E steps' gravity guesses (:func:`_grav_seeded`) begin."""
+    r2 = fma(y[0], y[0], fma(y[1], y[1], y[2] * y[2]))
+    return math.sqrt(r2) * (1.0 / r2)
+
+
+@njit(forceinline=True)
+def _grav_seeded(rx, ry, rz, u, hu2):
+    """J2 gravity (4.7) at r and 1/|r|, from a guess u of 1/|r| (hu2 = u^2 / 2) refined by
+    one Newton step, u (3/2 - |r|^2 u^2 / 2): relative error e -> 3/2 e^2 + 1/2 e^3.
+
+    No division or square root: those are the slowest vector instructions, and the latency of
+    a division and a square root in a row sat on the step's critical path. The P-E-C-E step's
+    guess is the quadratic extrapolation of the last three nodes' 1/|r|, off by about
+    (|v| h / |r|)^3: 1e-15 at 200 Hz, 6e-9 for a 1 s coast step at 6 km/s. One Newton step
+    makes that a few ulp, so the gravity is :func:`_grav`'s to rounding, and every node's
+    1/|r| is refined again from its own position (rounding does not accumulate). Same
+    operations in every kernel and at every vector width.
+    """
+    r2 = fma(rx, rx, fma(ry, ry, rz * rz))
+    ir = u * fma(-hu2, r2, 1.5)
+    gx, gy, gz = _j2(rx, ry, rz, ir, ir * ir)
+    return gx, gy, gz, ir
 
 
 @njit(forceinline=True)
@@ -180,12 +219,15 @@ def _sensed(c, im, lev, LEVER):
 
 @njit(forceinline=True)
 def _pece(S, c, y0, y1, y2, f0, f1, f2, im, lev, LEVER):
-    """One Hamming P-E-C-E step of one case; returns y_{k+1} (10) + f_{k+1} (7) as a 17-tuple.
+    """One Hamming P-E-C-E step of one case; f = [dv (3), dq (4), 1/|r|] (8-tuples). Returns
+    y_{k+1} (10) + f_{k+1} (8) as an 18-tuple.
 
     The position corrector needs only the predicted velocity, so both gravity evaluations
-    start early; f_{k+1} is evaluated at the corrected state before the quaternion is
-    renormalised (|q| - 1 is at the truncation-error level, far below any effect), which takes
-    the square root and division of the renormalisation off the critical path.
+    start early, each one Newton step from the quadratic extrapolation of the three nodes'
+    1/|r| (:func:`_grav_seeded`). f_{k+1} is evaluated at the corrected state before the quaternion is
+    renormalised, and the renormalisation is the first-order q (3 - |q|^2) / 2: the corrector
+    leaves |q|^2 - 1 at the truncation-error level e (~1e-15), so its error, 3/8 e^2, is far
+    below rounding, and neither needs a division or square root.
     """
     ax, ay, az, hx, hy, hz = _sensed(c, im, lev, LEVER)
     prx = predict(S, y0[0], y1[0], y2[0], y0[3], y1[3], y2[3])
@@ -197,8 +239,10 @@ def _pece(S, c, y0, y1, y2, f0, f1, f2, im, lev, LEVER):
     crx = correct(S, y0[0], y1[0], y2[0], pvx, y0[3], y1[3], y2[3])
     cry = correct(S, y0[1], y1[1], y2[1], pvy, y0[4], y1[4], y2[4])
     crz = correct(S, y0[2], y1[2], y2[2], pvz, y0[5], y1[5], y2[5])
-    gpx, gpy, gpz = _grav(prx, pry, prz)
-    gcx, gcy, gcz = _grav(crx, cry, crz)
+    u = fma(3.0, f0[7] - f1[7], f2[7])  # 1/|r| at k+1, extrapolated
+    hu2 = 0.5 * u * u
+    gpx, gpy, gpz, _ = _grav_seeded(prx, pry, prz, u, hu2)
+    gcx, gcy, gcz, irc = _grav_seeded(crx, cry, crz, u, hu2)
     pq1 = predict(S, y0[6], y1[6], y2[6], f0[3], f1[3], f2[3])
     pq2 = predict(S, y0[7], y1[7], y2[7], f0[4], f1[4], f2[4])
     pq3 = predict(S, y0[8], y1[8], y2[8], f0[5], f1[5], f2[5])
@@ -212,9 +256,9 @@ def _pece(S, c, y0, y1, y2, f0, f1, f2, im, lev, LEVER):
     cq3 = correct(S, y0[8], y1[8], y2[8], d[5], f0[5], f1[5], f2[5])
     cq4 = correct(S, y0[9], y1[9], y2[9], d[6], f0[6], f1[6], f2[6])
     e = _rotq(cq1, cq2, cq3, cq4, ax, ay, az, hx, hy, hz)
-    inv = 1.0 / math.sqrt(fma(cq1, cq1, fma(cq2, cq2, fma(cq3, cq3, cq4 * cq4))))
+    inv = fma(-0.5, fma(cq1, cq1, fma(cq2, cq2, fma(cq3, cq3, cq4 * cq4))), 1.5)
     return (crx, cry, crz, cvx, cvy, cvz, cq1 * inv, cq2 * inv, cq3 * inv, cq4 * inv,
-            e[0] + gcx, e[1] + gcy, e[2] + gcz, e[3], e[4], e[5], e[6])
+            e[0] + gcx, e[1] + gcy, e[2] + gcz, e[3], e[4], e[5], e[6], irc)
 
 
 @njit(forceinline=True)
@@ -232,16 +276,17 @@ def _axpy(y, a, k):
 
 @njit(forceinline=True)
 def _f_at(c, y, im, lev, LEVER):
-    """The 7 stored derivative components at state y with raw node row im."""
+    """The N_F stored derivative values (dv, dq, 1/|r|) at state y with raw node row im."""
     ax, ay, az, hx, hy, hz = _sensed(c, im, lev, LEVER)
-    return _deriv(y[0], y[1], y[2], y[6], y[7], y[8], y[9], ax, ay, az, hx, hy, hz)
+    d = _deriv(y[0], y[1], y[2], y[6], y[7], y[8], y[9], ax, ay, az, hx, hy, hz)
+    return d[0], d[1], d[2], d[3], d[4], d[5], d[6], _inv_r(y)
 
 
 @njit(forceinline=True)
 def _rk4(h, c, y, im0, im1, lev, LEVER):
     """One classical RK4 step (IMU at the half step by linear interpolation); q renormalised.
 
-    Returns y_{k+1} (10) + f_{k+1} (7) as a 17-tuple, like :func:`_pece`.
+    Returns y_{k+1} (10) + f_{k+1} (8, with 1/|r|) as an 18-tuple, like :func:`_pece`.
     """
     imm = (0.5 * (im0[0] + im1[0]), 0.5 * (im0[1] + im1[1]), 0.5 * (im0[2] + im1[2]),
            0.5 * (im0[3] + im1[3]), 0.5 * (im0[4] + im1[4]), 0.5 * (im0[5] + im1[5]),
@@ -269,7 +314,7 @@ def _rk4(h, c, y, im0, im1, lev, LEVER):
     q1, q2, q3, q4 = n[6] * inv, n[7] * inv, n[8] * inv, n[9] * inv
     e = _deriv(n[0], n[1], n[2], q1, q2, q3, q4, s1[0], s1[1], s1[2], s1[3], s1[4], s1[5])
     return (n[0], n[1], n[2], n[3], n[4], n[5], q1, q2, q3, q4,
-            e[0], e[1], e[2], e[3], e[4], e[5], e[6])
+            e[0], e[1], e[2], e[3], e[4], e[5], e[6], _inv_r(n))
 
 
 @njit(forceinline=True)
@@ -391,8 +436,8 @@ def _row10(A, i):
 
 
 @njit(forceinline=True)
-def _row7(A, i):
-    return (A[i, 0], A[i, 1], A[i, 2], A[i, 3], A[i, 4], A[i, 5], A[i, 6])
+def _row8(A, i):
+    return (A[i, 0], A[i, 1], A[i, 2], A[i, 3], A[i, 4], A[i, 5], A[i, 6], A[i, 7])
 
 
 @njit
@@ -449,7 +494,7 @@ def _navigate_one(node_imu, node_time, seg_nodes, seg_h, seg_corr, x0, coef, C, 
     levt = (lev[0], lev[1], lev[2])
     par = (par_a[0], par_a[1], par_a[2], par_a[3], par_a[4], par_a[5], par_a[6])
     Y = np.empty((3, 10))
-    F = np.empty((3, 7))
+    F = np.empty((3, N_F))
     ast = np.full(N_A, math.nan)  # P, rho, g, h, Mach, T, qbar, C_A, Mach one node earlier, cell i, j
     for j in range(10):
         Y[2, j] = x0[j]
@@ -466,7 +511,7 @@ def _navigate_one(node_imu, node_time, seg_nodes, seg_h, seg_corr, x0, coef, C, 
         for j in range(10):
             Y[2, j] = y[j]
         f = _f_at(c, _row10(Y, 2), _tuple9(node_imu[n0]), levt, lever_on)
-        for j in range(7):
+        for j in range(N_F):
             F[2, j] = f[j]
         n_rk = min(2, n1 - n0)
         for i in range(n_rk):
@@ -474,7 +519,7 @@ def _navigate_one(node_imu, node_time, seg_nodes, seg_h, seg_corr, x0, coef, C, 
                      _tuple9(node_imu[n0 + i + 1]), levt, lever_on)
             for j in range(10):
                 Y[1 - i, j] = r[j]
-            for j in range(7):
+            for j in range(N_F):
                 F[1 - i, j] = r[10 + j]
             jo = _one_post(n0 + i + 1, Y, 1 - i, node_time, node_imu, c, levt, lever_on, cb,
                            out_nodes, jo, atm_nodes, ast, par, cfg, mass_t, mass_kg, ca_mach,
@@ -484,11 +529,11 @@ def _navigate_one(node_imu, node_time, seg_nodes, seg_h, seg_corr, x0, coef, C, 
             continue
         s0, s1, s2 = np.int64(0), np.int64(1), np.int64(2)
         for k in range(n0 + 2, n1):
-            r = _pece(S, c, _row10(Y, s0), _row10(Y, s1), _row10(Y, s2), _row7(F, s0),
-                      _row7(F, s1), _row7(F, s2), _tuple9(node_imu[k + 1]), levt, lever_on)
+            r = _pece(S, c, _row10(Y, s0), _row10(Y, s1), _row10(Y, s2), _row8(F, s0),
+                      _row8(F, s1), _row8(F, s2), _tuple9(node_imu[k + 1]), levt, lever_on)
             for j in range(10):
                 Y[s2, j] = r[j]
-            for j in range(7):
+            for j in range(N_F):
                 F[s2, j] = r[10 + j]
             s0, s1, s2 = s2, s0, s1
             jo = _one_post(k + 1, Y, s0, node_time, node_imu, c, levt, lever_on, cb, out_nodes, jo,
@@ -514,10 +559,10 @@ def _ld10(W, o):
 
 
 @njit(forceinline=True)
-def _ld7(W, o):
+def _ld8(W, o):
     V = LANES
     return (_ld(W, o), _ld(W, o + V), _ld(W, o + 2 * V), _ld(W, o + 3 * V), _ld(W, o + 4 * V),
-            _ld(W, o + 5 * V), _ld(W, o + 6 * V))
+            _ld(W, o + 5 * V), _ld(W, o + 6 * V), _ld(W, o + 7 * V))
 
 
 @njit(forceinline=True)
@@ -532,11 +577,11 @@ def _ld24(W, o):
 
 
 @njit(forceinline=True)
-def _st17(W, oy, of, r):
+def _st18(W, oy, of, r):
     V = LANES
     for j in range(10):
         _st(W, oy + j * V, r[j])
-    for j in range(7):
+    for j in range(N_F):
         _st(W, of + j * V, r[10 + j])
 
 
@@ -550,9 +595,9 @@ def _pece_blocks(W, b0, b1, Y0, Y1, Y2, F0, F1, F2, S, im, lev, LEVER):
         for l in range(V):
             o = base + l
             r = _pece(S, _ld24(W, o + C_ROW * V), _ld10(W, o + Y0 * V), _ld10(W, o + Y1 * V),
-                      _ld10(W, o + Y2 * V), _ld7(W, o + F0 * V), _ld7(W, o + F1 * V),
-                      _ld7(W, o + F2 * V), im, lev, LEVER)
-            _st17(W, o + Y2 * V, o + F2 * V, r)
+                      _ld10(W, o + Y2 * V), _ld8(W, o + F0 * V), _ld8(W, o + F1 * V),
+                      _ld8(W, o + F2 * V), im, lev, LEVER)
+            _st18(W, o + Y2 * V, o + F2 * V, r)
 
 
 @njit
@@ -592,7 +637,7 @@ def _blk_start(W, b0, b1, cur, n0, node_imu, lev, lever_on, corr, restart):
             for j in range(10):
                 W[o + (Y_ROW[2] + j) * V] = y[j]
             f = _f_at(c, y, ims, lev, lever_on)
-            for j in range(7):
+            for j in range(N_F):
                 W[o + (F_ROW[2] + j) * V] = f[j]
 
 
@@ -607,7 +652,7 @@ def _blk_rk4(W, b0, b1, src, dst, h, im0, im1, lev, lever_on):
             r = _rk4(h, c, y, im0, im1, lev, lever_on)
             for j in range(10):
                 W[o + (Y_ROW[dst] + j) * V] = r[j]
-            for j in range(7):
+            for j in range(N_F):
                 W[o + (F_ROW[dst] + j) * V] = r[10 + j]
 
 
@@ -984,6 +1029,7 @@ def _blk_post(k, W, X, b0, b1, cur, node_time, node_imu, lev, lever_on, cb, out_
 def _blocks_impl(node_imu, node_time, seg_nodes, seg_h, seg_corr, x0, coef, C, lev_a, out_nodes, atm_nodes,
                  cb_m, cfg, mass_t, mass_kg, ca_mach, ca_alpha, ca_table, atm_par, prof, final,
                  status, LEVER):
+    align_stack()  # 64-byte spill slots for the 512-bit vectors
     V = LANES
     n_blocks = x0.shape[0] // V
     W = np.empty(n_blocks * ROWS * V)

@@ -42,3 +42,26 @@ def test_point_mass_limit_and_j2_sign():
     assert abs(-g[0] - MU / R**2 * (1 + 1.5 * J2)) < 1e-12
     gp = gravity_j2(np.array([0.0, 0.0, R]))
     assert abs(-gp[2] - MU / R**2 * (1 - 3 * J2)) < 1e-12
+
+
+def test_seeded_gravity_converges_quadratically_to_the_exact_one():
+    """The P-E-C-E step's gravity (one Newton step for 1/|r| from a guess, no division or
+    square root) against the exact 1/|r| in long double: a guess off by a relative e comes
+    back off by 3/2 e^2 (the Newton step's analytic error) plus rounding; the kernel's guesses
+    (e <= 1e-8 even for a 1 s coast step) give the exact-division gravity to a few ulp."""
+    from instar_dask.core.navigation import _grav, _grav_seeded
+
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        d = rng.normal(size=3)
+        r = (R + rng.uniform(0, 2e5)) * d / np.linalg.norm(d)
+        exact = 1.0 / np.sqrt(np.sum(np.longdouble(r) ** 2))
+        g_ref = np.array(_grav(*r))
+        for e in (1e-3, 1e-5, 1e-8, 1e-12):
+            for sign in (1.0, -1.0):
+                u = float(exact * (1 + sign * e))
+                *g, ir = _grav_seeded(*r, u, 0.5 * u * u)
+                rel = float(abs(np.longdouble(ir) / exact - 1))
+                assert rel <= 1.5 * e * e * (1 + 2 * e) + 4e-16, (e, rel)
+                if e <= 1e-8:  # a few ulp of |g|
+                    assert np.abs(np.array(g) - g_ref).max() <= 2e-15 * np.linalg.norm(g_ref)
