@@ -226,8 +226,9 @@ def _pece(S, c, y0, y1, y2, f0, f1, f2, im, lev, LEVER):
     start early, each one Newton step from the quadratic extrapolation of the three nodes'
     1/|r| (:func:`_grav_seeded`). f_{k+1} is evaluated at the corrected state before the quaternion is
     renormalised, and the renormalisation is the first-order q (3 - |q|^2) / 2: the corrector
-    leaves |q|^2 - 1 at the truncation-error level e (~1e-15), so its error, 3/8 e^2, is far
-    below rounding, and neither needs a division or square root.
+    leaves |q|^2 - 1 at its truncation-error level e, about (h |w|)^5 (1e-15 at 200 Hz and
+    0.2 rad/s), so the error 3/8 e^2 is far below rounding (and only ever scales q, which
+    the next step corrects); neither needs a division or square root.
     """
     ax, ay, az, hx, hy, hz = _sensed(c, im, lev, LEVER)
     prx = predict(S, y0[0], y1[0], y2[0], y0[3], y1[3], y2[3])
