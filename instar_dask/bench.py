@@ -352,7 +352,7 @@ def count_step_flops() -> dict:
     f1 = tuple(_Flop(x.v) for x in f)
     f2 = tuple(_Flop(x.v) for x in f)
     _Flop.counts, _Flop.unique, _Flop.seen = Counter(), Counter(), {}
-    step(S, c, y, y1, y2, f, f1, f2, im, (0.0, 0.0, 0.0), False)
+    step(S, c, y, y1, y2, f, f1, f2, im, (0.0, 0.0, 0.0), False, True)
     kinds = ("add", "sub", "mul", "div", "sqrt")
     k = {kind: _Flop.unique.get(kind, 0) for kind in kinds}
     k["flops"] = sum(k.values())

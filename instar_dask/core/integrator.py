@@ -72,27 +72,43 @@ def scaled_coefficients(C, h):
 
 
 @njit(forceinline=True)
-def predict(S, y0, y1, y2, f0, f1, f2):
-    """One component of the predictor with scaled coefficients ``S``.
+def history(A1, A2, y0, y1, y2):
+    """The state part of a step, y0 + [A1 (y1 - y0) + A2 (y2 - y0)], which is
+    A0 y0 + A1 y1 + A2 y2 with A0 = 1 - A1 - A2 exactly; the differences of neighbouring
+    states are small and exact, so fewer roundings fall on the large state values (and it
+    needs 20 multiplications fewer per navigation step than the three products). When the
+    corrector's (a1, a2) are the predictor's (A1, A2), as for MSL and for Adams, the
+    corrector's part is this same number, computed once (:func:`predict_from`,
+    :func:`correct_from`)."""
+    return y0 + fma(A1, y1 - y0, A2 * (y2 - y0))
 
-    Evaluated as y0 + [A1 (y1 - y0) + A2 (y2 - y0)] + h (B0 f0 + B1 f1 + B2 f2), which is the
-    formula with A0 = 1 - A1 - A2 exactly; the differences of neighbouring states are small and
-    exact, so fewer roundings fall on the large state values (and it needs 20 multiplications
-    fewer per navigation step than A0 y0 + A1 y1 + A2 y2). Products are fused into the sums
-    (:func:`~instar_dask.core.fastmath.fma`).
-    """
-    return (y0 + fma(S[1], y1 - y0, S[2] * (y2 - y0))) + fma(S[3], f0, fma(S[4], f1, S[5] * f2))
+
+@njit(forceinline=True)
+def predict_from(S, base, f0, f1, f2):
+    """Predictor from its :func:`history` part ``base`` (S[1], S[2]): base + h (B0 f0 + B1 f1
+    + B2 f2), products fused into the sums (:func:`~instar_dask.core.fastmath.fma`)."""
+    return base + fma(S[3], f0, fma(S[4], f1, S[5] * f2))
+
+
+@njit(forceinline=True)
+def correct_from(S, base, fs, f0, f1, f2):
+    """Corrector from its :func:`history` part ``base`` (S[7], S[8]); ``fs`` = f*_{k+1}:
+    base + (h/24)(b_-1 fs + b0 f0 + b1 f1 + b2 f2), products fused into the sums."""
+    return base + fma(S[9], fs, fma(S[10], f0, fma(S[11], f1, S[12] * f2)))
+
+
+@njit(forceinline=True)
+def predict(S, y0, y1, y2, f0, f1, f2):
+    """One component of the predictor with scaled coefficients ``S``:
+    :func:`history` (A1, A2) + h (B0 f0 + B1 f1 + B2 f2)."""
+    return predict_from(S, history(S[1], S[2], y0, y1, y2), f0, f1, f2)
 
 
 @njit(forceinline=True)
 def correct(S, y0, y1, y2, fs, f0, f1, f2):
-    """One component of the corrector with scaled coefficients ``S``; ``fs`` = f*_{k+1}.
-
-    Evaluated as y0 + [a1 (y1 - y0) + a2 (y2 - y0)] + (h/24)(b_-1 fs + b0 f0 + b1 f1 + b2 f2),
-    products fused into the sums like :func:`predict`.
-    """
-    return ((y0 + fma(S[7], y1 - y0, S[8] * (y2 - y0)))
-            + fma(S[9], fs, fma(S[10], f0, fma(S[11], f1, S[12] * f2))))
+    """One component of the corrector with scaled coefficients ``S``; ``fs`` = f*_{k+1}:
+    :func:`history` (a1, a2) + (h/24)(b_-1 fs + b0 f0 + b1 f1 + b2 f2)."""
+    return correct_from(S, history(S[7], S[8], y0, y1, y2), fs, f0, f1, f2)
 
 
 def _py(fn):
@@ -130,7 +146,14 @@ def integrate(f, t0, y0, h, n_steps, coefs=None, *, corrector=True, start_steps=
         y[k + 1] = rk4_step(f, t[k], y[k], h) if start_steps is None else start_steps[k]
         fs[k + 1] = f(t[k + 1], y[k + 1])
     S = _py(scaled_coefficients)(C, h)
-    pred, corr = _py(predict), _py(correct)
+    hist, pred_from, corr_from = _py(history), _py(predict_from), _py(correct_from)
+
+    def pred(S, y0, y1, y2, f0, f1, f2):
+        return pred_from(S, hist(S[1], S[2], y0, y1, y2), f0, f1, f2)
+
+    def corr(S, y0, y1, y2, fs, f0, f1, f2):
+        return corr_from(S, hist(S[7], S[8], y0, y1, y2), fs, f0, f1, f2)
+
     for k in range(2, n_steps):
         yp = pred(S, y[k], y[k - 1], y[k - 2], fs[k], fs[k - 1], fs[k - 2])
         fp = f(t[k + 1], yp)

@@ -57,6 +57,7 @@ Outputs at selected nodes (``NAV_QUANTITIES`` then, with an atmosphere window,
 import math
 
 import numpy as np
+from numba import literally
 
 from instar_dask.constants import MARS_GM_M3_S2, MARS_J2, MARS_OMEGA_RAD_S, MARS_R_EQ_M
 from instar_dask.core._jit import njit
@@ -86,7 +87,15 @@ from instar_dask.core.atmosphere import (
 from instar_dask.core.fastmath import fma
 from instar_dask.core.frames import wrap_pi
 from instar_dask.core.imu import N_IMU_COEFS, apply_coefficients, apply_gyro_matrix
-from instar_dask.core.integrator import N_COEFS, correct, predict, scaled_coefficients
+from instar_dask.core.integrator import (
+    N_COEFS,
+    correct,
+    correct_from,
+    history,
+    predict,
+    predict_from,
+    scaled_coefficients,
+)
 from instar_dask.core.memory import align_stack
 from instar_dask.core.memory import load as _ld  # unchecked: offsets are row constants
 from instar_dask.core.memory import store as _st
@@ -218,9 +227,11 @@ def _sensed(c, im, lev, LEVER):
 
 
 @njit(forceinline=True)
-def _pece(S, c, y0, y1, y2, f0, f1, f2, im, lev, LEVER):
+def _pece(S, c, y0, y1, y2, f0, f1, f2, im, lev, LEVER, SAME_A):
     """One Hamming P-E-C-E step of one case; f = [dv (3), dq (4), 1/|r|] (8-tuples). Returns
-    y_{k+1} (10) + f_{k+1} (8) as an 18-tuple.
+    y_{k+1} (10) + f_{k+1} (8) as an 18-tuple. ``SAME_A`` (compile-time): the corrector's
+    (a1, a2) equal the predictor's (A1, A2), so its state part is the predictor's
+    (:func:`~instar_dask.core.integrator.history`), the same bits computed once.
 
     The position corrector needs only the predicted velocity, so both gravity evaluations
     start early, each one Newton step from the quadratic extrapolation of the three nodes'
@@ -231,31 +242,44 @@ def _pece(S, c, y0, y1, y2, f0, f1, f2, im, lev, LEVER):
     the next step corrects); neither needs a division or square root.
     """
     ax, ay, az, hx, hy, hz = _sensed(c, im, lev, LEVER)
-    prx = predict(S, y0[0], y1[0], y2[0], y0[3], y1[3], y2[3])
-    pry = predict(S, y0[1], y1[1], y2[1], y0[4], y1[4], y2[4])
-    prz = predict(S, y0[2], y1[2], y2[2], y0[5], y1[5], y2[5])
-    pvx = predict(S, y0[3], y1[3], y2[3], f0[0], f1[0], f2[0])
-    pvy = predict(S, y0[4], y1[4], y2[4], f0[1], f1[1], f2[1])
-    pvz = predict(S, y0[5], y1[5], y2[5], f0[2], f1[2], f2[2])
-    crx = correct(S, y0[0], y1[0], y2[0], pvx, y0[3], y1[3], y2[3])
-    cry = correct(S, y0[1], y1[1], y2[1], pvy, y0[4], y1[4], y2[4])
-    crz = correct(S, y0[2], y1[2], y2[2], pvz, y0[5], y1[5], y2[5])
+    bp = (history(S[1], S[2], y0[0], y1[0], y2[0]), history(S[1], S[2], y0[1], y1[1], y2[1]),
+          history(S[1], S[2], y0[2], y1[2], y2[2]), history(S[1], S[2], y0[3], y1[3], y2[3]),
+          history(S[1], S[2], y0[4], y1[4], y2[4]), history(S[1], S[2], y0[5], y1[5], y2[5]),
+          history(S[1], S[2], y0[6], y1[6], y2[6]), history(S[1], S[2], y0[7], y1[7], y2[7]),
+          history(S[1], S[2], y0[8], y1[8], y2[8]), history(S[1], S[2], y0[9], y1[9], y2[9]))
+    if SAME_A:
+        bc = bp
+    else:
+        bc = (history(S[7], S[8], y0[0], y1[0], y2[0]), history(S[7], S[8], y0[1], y1[1], y2[1]),
+              history(S[7], S[8], y0[2], y1[2], y2[2]), history(S[7], S[8], y0[3], y1[3], y2[3]),
+              history(S[7], S[8], y0[4], y1[4], y2[4]), history(S[7], S[8], y0[5], y1[5], y2[5]),
+              history(S[7], S[8], y0[6], y1[6], y2[6]), history(S[7], S[8], y0[7], y1[7], y2[7]),
+              history(S[7], S[8], y0[8], y1[8], y2[8]), history(S[7], S[8], y0[9], y1[9], y2[9]))
+    prx = predict_from(S, bp[0], y0[3], y1[3], y2[3])
+    pry = predict_from(S, bp[1], y0[4], y1[4], y2[4])
+    prz = predict_from(S, bp[2], y0[5], y1[5], y2[5])
+    pvx = predict_from(S, bp[3], f0[0], f1[0], f2[0])
+    pvy = predict_from(S, bp[4], f0[1], f1[1], f2[1])
+    pvz = predict_from(S, bp[5], f0[2], f1[2], f2[2])
+    crx = correct_from(S, bc[0], pvx, y0[3], y1[3], y2[3])
+    cry = correct_from(S, bc[1], pvy, y0[4], y1[4], y2[4])
+    crz = correct_from(S, bc[2], pvz, y0[5], y1[5], y2[5])
     u = fma(3.0, f0[7] - f1[7], f2[7])  # 1/|r| at k+1, extrapolated
     hu2 = 0.5 * u * u
     gpx, gpy, gpz, _ = _grav_seeded(prx, pry, prz, u, hu2)
     gcx, gcy, gcz, irc = _grav_seeded(crx, cry, crz, u, hu2)
-    pq1 = predict(S, y0[6], y1[6], y2[6], f0[3], f1[3], f2[3])
-    pq2 = predict(S, y0[7], y1[7], y2[7], f0[4], f1[4], f2[4])
-    pq3 = predict(S, y0[8], y1[8], y2[8], f0[5], f1[5], f2[5])
-    pq4 = predict(S, y0[9], y1[9], y2[9], f0[6], f1[6], f2[6])
+    pq1 = predict_from(S, bp[6], f0[3], f1[3], f2[3])
+    pq2 = predict_from(S, bp[7], f0[4], f1[4], f2[4])
+    pq3 = predict_from(S, bp[8], f0[5], f1[5], f2[5])
+    pq4 = predict_from(S, bp[9], f0[6], f1[6], f2[6])
     d = _rotq(pq1, pq2, pq3, pq4, ax, ay, az, hx, hy, hz)
-    cvx = correct(S, y0[3], y1[3], y2[3], d[0] + gpx, f0[0], f1[0], f2[0])
-    cvy = correct(S, y0[4], y1[4], y2[4], d[1] + gpy, f0[1], f1[1], f2[1])
-    cvz = correct(S, y0[5], y1[5], y2[5], d[2] + gpz, f0[2], f1[2], f2[2])
-    cq1 = correct(S, y0[6], y1[6], y2[6], d[3], f0[3], f1[3], f2[3])
-    cq2 = correct(S, y0[7], y1[7], y2[7], d[4], f0[4], f1[4], f2[4])
-    cq3 = correct(S, y0[8], y1[8], y2[8], d[5], f0[5], f1[5], f2[5])
-    cq4 = correct(S, y0[9], y1[9], y2[9], d[6], f0[6], f1[6], f2[6])
+    cvx = correct_from(S, bc[3], d[0] + gpx, f0[0], f1[0], f2[0])
+    cvy = correct_from(S, bc[4], d[1] + gpy, f0[1], f1[1], f2[1])
+    cvz = correct_from(S, bc[5], d[2] + gpz, f0[2], f1[2], f2[2])
+    cq1 = correct_from(S, bc[6], d[3], f0[3], f1[3], f2[3])
+    cq2 = correct_from(S, bc[7], d[4], f0[4], f1[4], f2[4])
+    cq3 = correct_from(S, bc[8], d[5], f0[5], f1[5], f2[5])
+    cq4 = correct_from(S, bc[9], d[6], f0[6], f1[6], f2[6])
     e = _rotq(cq1, cq2, cq3, cq4, ax, ay, az, hx, hy, hz)
     inv = fma(-0.5, fma(cq1, cq1, fma(cq2, cq2, fma(cq3, cq3, cq4 * cq4))), 1.5)
     return (crx, cry, crz, cvx, cvy, cvz, cq1 * inv, cq2 * inv, cq3 * inv, cq4 * inv,
@@ -531,7 +555,7 @@ def _navigate_one(node_imu, node_time, seg_nodes, seg_h, seg_corr, x0, coef, C, 
         s0, s1, s2 = np.int64(0), np.int64(1), np.int64(2)
         for k in range(n0 + 2, n1):
             r = _pece(S, c, _row10(Y, s0), _row10(Y, s1), _row10(Y, s2), _row8(F, s0),
-                      _row8(F, s1), _row8(F, s2), _tuple9(node_imu[k + 1]), levt, lever_on)
+                      _row8(F, s1), _row8(F, s2), _tuple9(node_imu[k + 1]), levt, lever_on, False)
             for j in range(10):
                 Y[s2, j] = r[j]
             for j in range(N_F):
@@ -587,7 +611,7 @@ def _st18(W, oy, of, r):
 
 
 @njit(forceinline=True)
-def _pece_blocks(W, b0, b1, Y0, Y1, Y2, F0, F1, F2, S, im, lev, LEVER):
+def _pece_blocks(W, b0, b1, Y0, Y1, Y2, F0, F1, F2, S, im, lev, LEVER, SAME_A):
     """One P-E-C-E step of blocks [b0, b1): slots (Y0, F0) = k, (Y1, F1) = k-1, (Y2, F2) = k-2;
     the result overwrites slot 2. Slot rows are compile-time constants at every call site."""
     V = LANES
@@ -597,7 +621,7 @@ def _pece_blocks(W, b0, b1, Y0, Y1, Y2, F0, F1, F2, S, im, lev, LEVER):
             o = base + l
             r = _pece(S, _ld24(W, o + C_ROW * V), _ld10(W, o + Y0 * V), _ld10(W, o + Y1 * V),
                       _ld10(W, o + Y2 * V), _ld8(W, o + F0 * V), _ld8(W, o + F1 * V),
-                      _ld8(W, o + F2 * V), im, lev, LEVER)
+                      _ld8(W, o + F2 * V), im, lev, LEVER, SAME_A)
             _st18(W, o + Y2 * V, o + F2 * V, r)
 
 
@@ -1029,7 +1053,7 @@ def _blk_post(k, W, X, b0, b1, cur, node_time, node_imu, lev, lever_on, cb, out_
 @njit(forceinline=True)
 def _blocks_impl(node_imu, node_time, seg_nodes, seg_h, seg_corr, x0, coef, C, lev_a, out_nodes, atm_nodes,
                  cb_m, cfg, mass_t, mass_kg, ca_mach, ca_alpha, ca_table, atm_par, prof, final,
-                 status, LEVER):
+                 status, LEVER, SAME_A):
     align_stack()  # 64-byte spill slots for the 512-bit vectors
     V = LANES
     n_blocks = x0.shape[0] // V
@@ -1078,7 +1102,7 @@ def _blocks_impl(node_imu, node_time, seg_nodes, seg_h, seg_corr, x0, coef, C, l
                     cur = 0
                     break
                 _pece_blocks(W, b0, b1, y0r, y1r, y2r, f0r, f1r, f2r, S, _tuple9(node_imu[k + 1]),
-                             lev, LEVER)
+                             lev, LEVER, SAME_A)
                 k += 1
                 if k == nxt or (k >= a0 and k <= a1):
                     jo = _blk_post(k, W, X, b0, b1, np.int64(2), node_time, node_imu, lev, LEVER, cb, out_nodes,
@@ -1089,7 +1113,7 @@ def _blocks_impl(node_imu, node_time, seg_nodes, seg_h, seg_corr, x0, coef, C, l
                     cur = 2
                     break
                 _pece_blocks(W, b0, b1, y2r, y0r, y1r, f2r, f0r, f1r, S, _tuple9(node_imu[k + 1]),
-                             lev, LEVER)
+                             lev, LEVER, SAME_A)
                 k += 1
                 if k == nxt or (k >= a0 and k <= a1):
                     jo = _blk_post(k, W, X, b0, b1, np.int64(1), node_time, node_imu, lev, LEVER, cb, out_nodes,
@@ -1100,7 +1124,7 @@ def _blocks_impl(node_imu, node_time, seg_nodes, seg_h, seg_corr, x0, coef, C, l
                     cur = 1
                     break
                 _pece_blocks(W, b0, b1, y1r, y2r, y0r, f1r, f2r, f0r, S, _tuple9(node_imu[k + 1]),
-                             lev, LEVER)
+                             lev, LEVER, SAME_A)
                 k += 1
                 if k == nxt or (k >= a0 and k <= a1):
                     jo = _blk_post(k, W, X, b0, b1, np.int64(0), node_time, node_imu, lev, LEVER, cb, out_nodes,
@@ -1125,21 +1149,24 @@ def _blocks_impl(node_imu, node_time, seg_nodes, seg_h, seg_corr, x0, coef, C, l
 @njit
 def _navigate_blocks(node_imu, node_time, seg_nodes, seg_h, seg_corr, x0, coef, C, lev, out_nodes, atm_nodes,
                      cb, cfg, mass_t, mass_kg, ca_mach, ca_alpha, ca_table, atm_par, prof, final,
-                     status):
-    """Batched kernel, no lever arm (the fast path)."""
+                     status, same_a):
+    """Batched kernel, no lever arm (the fast path); ``same_a``: see :func:`_pece` (compiled
+    once per value)."""
+    literally(same_a)
     _blocks_impl(node_imu, node_time, seg_nodes, seg_h, seg_corr, x0, coef, C, lev, out_nodes, atm_nodes,
                  cb, cfg, mass_t, mass_kg, ca_mach, ca_alpha, ca_table, atm_par, prof, final,
-                 status, False)
+                 status, False, same_a)
 
 
 @njit
 def _navigate_blocks_lever(node_imu, node_time, seg_nodes, seg_h, seg_corr, x0, coef, C, lev, out_nodes,
                            atm_nodes, cb, cfg, mass_t, mass_kg, ca_mach, ca_alpha, ca_table,
-                           atm_par, prof, final, status):
+                           atm_par, prof, final, status, same_a):
     """Batched kernel with the centre-of-mass lever-arm correction."""
+    literally(same_a)
     _blocks_impl(node_imu, node_time, seg_nodes, seg_h, seg_corr, x0, coef, C, lev, out_nodes, atm_nodes,
                  cb, cfg, mass_t, mass_kg, ca_mach, ca_alpha, ca_table, atm_par, prof, final,
-                 status, True)
+                 status, True, same_a)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1590,9 +1617,10 @@ def run_blocks(nodes, x0, coef, C, out_nodes, *, lever=None, vehicle_to_body=Non
     final = np.empty((K, 10))
     status = np.zeros((K, N_STATUS), dtype=np.int64)
     kernel = _navigate_blocks_lever if np.any(lev != 0.0) else _navigate_blocks
+    same_a = bool(C[7] == C[1] and C[8] == C[2])  # the corrector's state part is the predictor's
     kernel(nodes["node_imu"], nodes["node_time"], nodes["seg_nodes"], nodes["seg_h"], nodes["seg_corr"], x0, coef, C,
            lev, out_nodes, atm[0], cb, atm[1], atm[2], atm[3], atm[4], atm[5], atm[6], par, prof,
-           final, status)
+           final, status, same_a)
     return prof, final, status
 
 

@@ -292,7 +292,7 @@ def bits(a):
     return np.ascontiguousarray(a).view(np.int64)
 
 
-def assert_batched_equals_one_case(nodes, x0, coef, out, **kw):
+def assert_batched_equals_one_case(nodes, x0, coef, out, C=C_MSL, **kw):
     k = x0.shape[0]
     kp = -(-k // nav.LANES) * nav.LANES
     pad = kp - k
@@ -300,10 +300,10 @@ def assert_batched_equals_one_case(nodes, x0, coef, out, **kw):
     cp = np.concatenate([coef, np.repeat(coef[:1], pad, 0)])
     par = kw.pop("atm_par", None)
     parp = None if par is None else np.concatenate([par, np.repeat(par[:1], pad, 0)])
-    prof_b, final_b, status_b = nav.run_blocks(nodes, xp, cp, C_MSL, out, atm_par=parp, **kw)
+    prof_b, final_b, status_b = nav.run_blocks(nodes, xp, cp, C, out, atm_par=parp, **kw)
     assert np.all(np.isfinite(prof_b[:, :nav.N_NAV_Q, :k])) and np.all(np.isfinite(final_b))
     for i in range(k):
-        prof_1, final_1, status_1 = nav.run_one(nodes, x0[i], coef[i], C_MSL, out,
+        prof_1, final_1, status_1 = nav.run_one(nodes, x0[i], coef[i], C, out,
                                                 atm_par=None if par is None else par[i], **kw)
         assert np.array_equal(bits(final_1), bits(final_b[i])), i
         assert np.array_equal(bits(prof_1), bits(prof_b[:, :, i])), i
@@ -323,6 +323,18 @@ def eq_setup(msl):
 def test_batched_kernel_equals_one_case_kernel_bit_for_bit(eq_setup, k):
     nodes, x0, coef, out = eq_setup
     assert_batched_equals_one_case(nodes, x0[:k], coef[:k], out, vehicle_to_body=C_B_DS)
+
+
+def test_batched_equals_one_case_when_the_corrector_has_its_own_state_weights(eq_setup):
+    """MSL's corrector weighs the past states as its predictor does (a1, a2 = A1, A2), and the
+    batched kernel computes that part once; a scheme whose corrector differs (here the
+    Hamming predictor with an Adams-Moulton corrector) takes the general step, still equal
+    to the one-case kernel, and differs from MSL's."""
+    nodes, x0, coef, out = eq_setup
+    c = hamming_coefficients(-0.5, 0.5, 0.0, 0.0)
+    _, final, _ = assert_batched_equals_one_case(nodes, x0[:17], coef[:17], out, C=c, vehicle_to_body=C_B_DS)
+    _, final_msl, _ = nav.run_blocks(nodes, x0[:32], coef[:32], C_MSL, out, vehicle_to_body=C_B_DS)
+    assert not np.array_equal(final, final_msl[:17])
 
 
 def test_batched_equals_one_case_with_the_coarse_coast_step(msl):
