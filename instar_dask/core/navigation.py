@@ -227,6 +227,16 @@ def _sensed(c, im, lev, LEVER):
 
 
 @njit(forceinline=True)
+def _history10(A1, A2, y0, y1, y2):
+    """:func:`~instar_dask.core.integrator.history` of the 10 state components (tuples)."""
+    return (history(A1, A2, y0[0], y1[0], y2[0]), history(A1, A2, y0[1], y1[1], y2[1]),
+            history(A1, A2, y0[2], y1[2], y2[2]), history(A1, A2, y0[3], y1[3], y2[3]),
+            history(A1, A2, y0[4], y1[4], y2[4]), history(A1, A2, y0[5], y1[5], y2[5]),
+            history(A1, A2, y0[6], y1[6], y2[6]), history(A1, A2, y0[7], y1[7], y2[7]),
+            history(A1, A2, y0[8], y1[8], y2[8]), history(A1, A2, y0[9], y1[9], y2[9]))
+
+
+@njit(forceinline=True)
 def _pece(S, c, y0, y1, y2, f0, f1, f2, im, lev, LEVER, SAME_A):
     """One Hamming P-E-C-E step of one case; f = [dv (3), dq (4), 1/|r|] (8-tuples). Returns
     y_{k+1} (10) + f_{k+1} (8) as an 18-tuple. ``SAME_A`` (compile-time): the corrector's
@@ -242,19 +252,8 @@ def _pece(S, c, y0, y1, y2, f0, f1, f2, im, lev, LEVER, SAME_A):
     the next step corrects); neither needs a division or square root.
     """
     ax, ay, az, hx, hy, hz = _sensed(c, im, lev, LEVER)
-    bp = (history(S[1], S[2], y0[0], y1[0], y2[0]), history(S[1], S[2], y0[1], y1[1], y2[1]),
-          history(S[1], S[2], y0[2], y1[2], y2[2]), history(S[1], S[2], y0[3], y1[3], y2[3]),
-          history(S[1], S[2], y0[4], y1[4], y2[4]), history(S[1], S[2], y0[5], y1[5], y2[5]),
-          history(S[1], S[2], y0[6], y1[6], y2[6]), history(S[1], S[2], y0[7], y1[7], y2[7]),
-          history(S[1], S[2], y0[8], y1[8], y2[8]), history(S[1], S[2], y0[9], y1[9], y2[9]))
-    if SAME_A:
-        bc = bp
-    else:
-        bc = (history(S[7], S[8], y0[0], y1[0], y2[0]), history(S[7], S[8], y0[1], y1[1], y2[1]),
-              history(S[7], S[8], y0[2], y1[2], y2[2]), history(S[7], S[8], y0[3], y1[3], y2[3]),
-              history(S[7], S[8], y0[4], y1[4], y2[4]), history(S[7], S[8], y0[5], y1[5], y2[5]),
-              history(S[7], S[8], y0[6], y1[6], y2[6]), history(S[7], S[8], y0[7], y1[7], y2[7]),
-              history(S[7], S[8], y0[8], y1[8], y2[8]), history(S[7], S[8], y0[9], y1[9], y2[9]))
+    bp = _history10(S[1], S[2], y0, y1, y2)
+    bc = bp if SAME_A else _history10(S[7], S[8], y0, y1, y2)
     prx = predict_from(S, bp[0], y0[3], y1[3], y2[3])
     pry = predict_from(S, bp[1], y0[4], y1[4], y2[4])
     prz = predict_from(S, bp[2], y0[5], y1[5], y2[5])
