@@ -554,7 +554,8 @@ def _navigate_one(node_imu, node_time, seg_nodes, seg_h, seg_corr, x0, coef, C, 
         s0, s1, s2 = np.int64(0), np.int64(1), np.int64(2)
         for k in range(n0 + 2, n1):
             r = _pece(S, c, _row10(Y, s0), _row10(Y, s1), _row10(Y, s2), _row8(F, s0),
-                      _row8(F, s1), _row8(F, s2), _tuple9(node_imu[k + 1]), levt, lever_on, False)
+                      _row8(F, s1), _row8(F, s2), _tuple9(node_imu[k + 1]), levt, lever_on,
+                      False)  # the general step always: the batched kernel's shared part must equal it
             for j in range(10):
                 Y[s2, j] = r[j]
             for j in range(N_F):
