@@ -5,6 +5,7 @@
 * ``cache=True``: compiled once per machine, on first use (import compiles nothing).
 * ``nogil=True``: Dask worker threads may run kernels concurrently.
 * 512-bit vectors on AVX-512 CPUs (:func:`allow_512_bit_vectors`, applied at import).
+* ``refcounts=False`` (per function, :func:`njit`): no reference counting.
 """
 
 import os
@@ -64,8 +65,20 @@ def allow_512_bit_vectors() -> bool:
 WIDE_VECTORS = allow_512_bit_vectors()  # True: kernels compiled with 512-bit vectors
 
 
-def njit(*args, **kwargs):
-    """``numba.njit`` with the project's options (overridable per function)."""
+def njit(*args, refcounts=True, **kwargs):
+    """``numba.njit`` with the project's options (overridable per function).
+
+    ``refcounts=False`` compiles without numba's runtime (``_nrt=False``): the function
+    neither increments nor decrements the reference count of the arrays it binds. Every array
+    argument of a numba function otherwise costs two atomic read-modify-writes (about 20
+    cycles each) per call, inlined or not, which numba's reference-count pruning does not
+    remove across loops and branches: they took more than half the time of the FADS
+    estimator. Only for functions that allocate nothing (numba refuses to compile one that
+    does: "NRT required but not enabled") and return or store no array. Callees are compiled
+    with their own options: the ones that take arrays need the option too.
+    """
+    if not refcounts:
+        kwargs["_nrt"] = False
     opts = {**JIT_OPTIONS, **kwargs}
     if args and callable(args[0]):
         return numba.njit(**opts)(args[0])

@@ -16,7 +16,7 @@ import math
 from instar_dask.core._jit import njit
 
 
-@njit
+@njit(refcounts=False)
 def locate(axis, x):
     """Cell of ``x`` on a strictly increasing ``axis`` (n ≥ 2).
 
@@ -44,7 +44,7 @@ def locate(axis, x):
     return lo, (x - axis[lo]) / (axis[lo + 1] - axis[lo]), 0
 
 
-@njit
+@njit(refcounts=False)
 def locate_from(axis, x, i):
     """:func:`locate` started from cell ``i`` (walks to the neighbouring cells; ``i < 0``: a
     binary search). Same result as ``locate(axis, x)``; cheap when x moved little."""
@@ -66,18 +66,18 @@ def locate_from(axis, x, i):
     return i, (x - axis[i]) / (axis[i + 1] - axis[i]), 0
 
 
-@njit
+@njit(refcounts=False)
 def _lerp(a, b, w):
     return (1.0 - w) * a + w * b
 
 
-@njit
+@njit(refcounts=False)
 def _bilinear(table, i, j, wx, wy):
     return _lerp(_lerp(table[i, j], table[i, j + 1], wy),
                  _lerp(table[i + 1, j], table[i + 1, j + 1], wy), wx)
 
 
-@njit
+@njit(refcounts=False)
 def _trilinear(table, i, j, k, wx, wy, wz):
     c00 = _lerp(table[i, j, k], table[i, j, k + 1], wz)
     c01 = _lerp(table[i, j + 1, k], table[i, j + 1, k + 1], wz)
@@ -86,7 +86,7 @@ def _trilinear(table, i, j, k, wx, wy, wz):
     return _lerp(_lerp(c00, c01, wy), _lerp(c10, c11, wy), wx)
 
 
-@njit
+@njit(refcounts=False)
 def interp2(x_axis, y_axis, table, x, y):
     """Bilinear interpolation of ``table`` (nx, ny) at (x, y).
 
@@ -98,7 +98,7 @@ def interp2(x_axis, y_axis, table, x, y):
     return _bilinear(table, i, j, wx, wy), fx | fy
 
 
-@njit
+@njit(refcounts=False)
 def interp3(x_axis, y_axis, z_axis, table, x, y, z):
     """Trilinear interpolation of ``table`` (nx, ny, nz) at (x, y, z).
 
@@ -110,7 +110,7 @@ def interp3(x_axis, y_axis, z_axis, table, x, y, z):
     return _trilinear(table, i, j, k, wx, wy, wz), fx | fy | fz
 
 
-@njit
+@njit(refcounts=False)
 def interp3_ports(x_axis, y_axis, z_axis, tables, x, y, z, out):
     """Trilinear interpolation of every port's table at once, without allocation.
 

@@ -150,7 +150,7 @@ def fads_config(gamma, *, max_inner=20, max_outer=50, mach_mode=MACH_FROM_PRESSU
 # --- pressure model ----------------------------------------------------------------------------
 
 
-@njit(forceinline=True)
+@njit(forceinline=True, refcounts=False)
 def mach_from_pressures(q, p_inf, gamma):
     """M = sqrt(2 q / (gamma P_inf)) (5.9 with rho = 2q/V^2); 0 where the ratio is not > 0."""
     r = 2.0 * q / (gamma * p_inf)
@@ -253,7 +253,7 @@ def _cp_lanes(typingctx, cpt, o, sk, sj, si, wx, wy, wz, hx, hy, hz, fx, fy, fz,
     return sig, codegen
 
 
-@njit(forceinline=True)
+@njit(forceinline=True, refcounts=False)
 def _cell(mach_axis, alpha_axis, beta_axis, mach, alpha, beta, cells):
     """The Cp lookup's cell: flat offset of its first corner in the :func:`port_major` tables,
     the alpha and Mach node strides (beta's is PORT_LANES), and per axis the weight, the cell
@@ -272,7 +272,7 @@ def _cell(mach_axis, alpha_axis, beta_axis, mach, alpha, beta, cells):
     return o, sj, si, wx, wy, wz, hx, hy, hz, fx, fy, fz
 
 
-@njit(forceinline=True)
+@njit(forceinline=True, refcounts=False)
 def cp_and_gradient(mach_axis, alpha_axis, beta_axis, cpt, mach, alpha, beta, work, cells):
     """Every port's Cp (``interp3_ports``, bit for bit) and its gradient in (M, alpha, beta).
 
@@ -289,7 +289,7 @@ def cp_and_gradient(mach_axis, alpha_axis, beta_axis, cpt, mach, alpha, beta, wo
     return fx | fy | fz
 
 
-@njit(forceinline=True)
+@njit(forceinline=True, refcounts=False)
 def cp_values(mach_axis, alpha_axis, beta_axis, cpt, mach, alpha, beta, work, cells):
     """Row 0 (Cp) of :func:`cp_and_gradient`, the same bits, without the gradient (rows 1-3
     are set to 0: with every axis marked clamped the compiler drops their arithmetic)."""
@@ -298,7 +298,7 @@ def cp_values(mach_axis, alpha_axis, beta_axis, cpt, mach, alpha, beta, work, ce
     return fx | fy | fz
 
 
-@njit(forceinline=True)
+@njit(forceinline=True, refcounts=False)
 def _mach(x, mach_in, cfg):
     """(M, dM/dq, dM/dP_inf) at local state x: from the pressures (5.9) or ``mach_in`` as given."""
     if cfg[CFG_MACH_MODE] == MACH_FROM_PRESSURE:
@@ -309,7 +309,7 @@ def _mach(x, mach_in, cfg):
     return mach_in, 0.0, 0.0
 
 
-@njit(forceinline=True)
+@njit(forceinline=True, refcounts=False)
 def _pressures(q, p_inf, z, cp, p_cfd, p_meas):
     """p_cfd = q Cp + P_inf and the transducer outputs p_meas = a + b P + c P^2 (3.12, 4.34)."""
     n = p_cfd.shape[0]
@@ -319,7 +319,7 @@ def _pressures(q, p_inf, z, cp, p_cfd, p_meas):
         p_meas[i] = z[i] + z[n + i] * p + z[2 * n + i] * p * p
 
 
-@njit(forceinline=True)
+@njit(forceinline=True, refcounts=False)
 def port_model(mach_axis, alpha_axis, beta_axis, cpt, x, mach_in, z, cfg, p_cfd, p_meas, jac,
                work, cells):
     """Port pressures and Jacobian at local state x (4,) (3.12, 4.34), in place.
@@ -342,7 +342,7 @@ def port_model(mach_axis, alpha_axis, beta_axis, cpt, x, mach_in, z, cfg, p_cfd,
     return mach, flag
 
 
-@njit(forceinline=True)
+@njit(forceinline=True, refcounts=False)
 def port_values(mach_axis, alpha_axis, beta_axis, cpt, x, mach_in, z, cfg, p_cfd, p_meas, work, cells):
     """p_cfd and p_meas of :func:`port_model` (the same bits) without the Jacobian; (Mach, flag)."""
     mach = _mach(x, mach_in, cfg)[0]
@@ -377,7 +377,7 @@ def fads_pressures(mach_axis, alpha_axis, beta_axis, cp, x, mach_in, z, cfg, out
 # --- small dense linear algebra (no allocation) ------------------------------------------------
 
 
-@njit(forceinline=True)
+@njit(forceinline=True, refcounts=False)
 def chol_factor(a, n, low, d, pivot_min=PIVOT_MIN):
     """Cholesky of the Jacobi-scaled SPD a[:n, :n]: D a D = L L^T, d = 1/sqrt(diag a).
 
@@ -404,7 +404,7 @@ def chol_factor(a, n, low, d, pivot_min=PIVOT_MIN):
     return True
 
 
-@njit(forceinline=True)
+@njit(forceinline=True, refcounts=False)
 def chol_solve(low, d, n, b, out):
     """Solve a out = b with the factor of :func:`chol_factor` (b and out distinct, (n,))."""
     for i in range(n):
@@ -421,7 +421,7 @@ def chol_solve(low, d, n, b, out):
         out[i] *= d[i]
 
 
-@njit(forceinline=True)
+@njit(forceinline=True, refcounts=False)
 def chol_solve4(a, b, out, pivot_min=PIVOT_MIN):
     """out = a^-1 b for the 4 x 4 SPD a: :func:`chol_factor` then :func:`chol_solve`, the same
     operations in the same order (the same bits), with the factor held in registers.
@@ -466,7 +466,7 @@ def chol_solve4(a, b, out, pivot_min=PIVOT_MIN):
     return True
 
 
-@njit
+@njit(forceinline=True, refcounts=False)
 def chol_inverse(low, d, n, out, e, col):
     """out[:n, :n] = a^-1 from the factor of :func:`chol_factor` (e, col: (n,) scratch)."""
     for j in range(n):
@@ -486,7 +486,7 @@ def chol_inverse(low, d, n, out, e, col):
 # --- inner loop (3.87 / 4.38) -----------------------------------------------------------------
 
 
-@njit(forceinline=True)
+@njit(forceinline=True, refcounts=False)
 def _weights(y, sigma, w):
     """w_i = 1/sigma_i^2 where y_i and sigma_i > 0 are finite, else 0."""
     for i in range(y.shape[0]):
@@ -495,7 +495,7 @@ def _weights(y, sigma, w):
                                  and abs(y[i]) < math.inf) else 0.0
 
 
-@njit(forceinline=True)
+@njit(forceinline=True, refcounts=False)
 def _residual_cost(y, p_meas, w, x, m, wm, r):
     """r = y - P~ (0 where w = 0), in place; returns r^T W r + (x - m)^T Gm^-1 (x - m) (3.87)."""
     cost = 0.0
@@ -511,7 +511,7 @@ def _residual_cost(y, p_meas, w, x, m, wm, r):
     return cost
 
 
-@njit(forceinline=True)
+@njit(forceinline=True, refcounts=False)
 def _normal_local(jac, y, p_meas, w, x, m, wm, r, nmat, u):
     """r = y - P~ (0 where w = 0); N = A^T W A + Gm^-1; u = A^T W r + Gm^-1 (m - x) (3.87).
 
@@ -553,7 +553,7 @@ def _normal_local(jac, y, p_meas, w, x, m, wm, r, nmat, u):
     return cost
 
 
-@njit
+@njit(forceinline=True, refcounts=False)
 def _inner(mach_axis, alpha_axis, beta_axis, cpt, y, w, m, wm, tol, mach_in, z, cfg, x, ws,
            need_jac):
     """Inner loop at one time from x (4,), in place (3.87). Returns (status bits, iterations, M).
@@ -643,7 +643,7 @@ def _workspace(n_port):
 # --- outer loop (4.40-4.41) and consider covariance (4.39) -------------------------------------
 
 
-@njit
+@njit(forceinline=True, refcounts=False)
 def _gain(jac, w, p_cfd, ninv, g):
     """G = N^-1 A^T W B_k (4 x 21): column (i, a/b/c) = N^-1 A_i^T w_i times (1, P_i, P_i^2)."""
     n = jac.shape[0]
@@ -660,7 +660,7 @@ def _gain(jac, w, p_cfd, ninv, g):
             g[a, 2 * n + i] = s * p * p
 
 
-@njit(forceinline=True)
+@njit(forceinline=True, refcounts=False)
 def _accumulate(w, r, p_cfd, hmat, v):
     """H += B_k^T W B_k, v += B_k^T W dy_k for one time (B_k row i: 1, P_i, P_i^2 at i, 7+i, 14+i)."""
     n = w.shape[0]
@@ -683,7 +683,7 @@ def _accumulate(w, r, p_cfd, hmat, v):
             v[2 * n + i] += wi * b2 * r[i]
 
 
-@njit
+@njit(forceinline=True, refcounts=False)
 def _schur_update(jac, w, p_cfd, u, ninv, g, sc, vc, nu):
     """Sc += C^T N^-1 C and vc += C^T N^-1 u for one time (C = A^T W B_k, G = N^-1 C; nu (4,))."""
     _gain(jac, w, p_cfd, ninv, g)
@@ -710,7 +710,7 @@ def _schur_update(jac, w, p_cfd, u, ninv, g, sc, vc, nu):
             sc[p, q2] += wi * s
 
 
-@njit(forceinline=True)
+@njit(forceinline=True, refcounts=False)
 def _apriori(m, k, last, have_last, cfg, mk):
     """A-priori mean of time k: row k of m, or (``APRIORI_PREVIOUS``, k > 0) the previous
     time's alpha, beta, q with this time's P_inf."""
@@ -721,7 +721,7 @@ def _apriori(m, k, last, have_last, cfg, mk):
             mk[a] = last[a]
 
 
-@njit
+@njit(refcounts=False)
 def _inner_pass(mach_axis, alpha_axis, beta_axis, cpt, y, sigma, m, wm, tol, mach_in, x_start, z,
                 cfg, first, want_schur, x_out, status_out, iters_out, mach_out, acc, ws):
     """One sequential inner pass over every time (3.87), accumulating the outer-loop sums.
@@ -780,7 +780,7 @@ def _inner_pass(mach_axis, alpha_axis, beta_axis, cpt, y, sigma, m, wm, tol, mac
     return solve_status, cost
 
 
-@njit
+@njit(refcounts=False)
 def _add_prior(hmat, v, z, m_z, wz):
     """H += Gz^-1, v += Gz^-1 (m_z - z) (4.40); returns the prior cost (z - m_z)^T Gz^-1 (z - m_z)."""
     c = 0.0
@@ -791,7 +791,7 @@ def _add_prior(hmat, v, z, m_z, wz):
     return c
 
 
-@njit
+@njit(refcounts=False)
 def _covariance_pass(mach_axis, alpha_axis, beta_axis, cpt, y, sigma, m, wm, mach_in, z, gz, cfg,
                      x_out, status_out, pc_out, pn_out, resid_out, ws):
     """Noise-only and consider covariances (4.39) and residuals at the final (x_k, z)."""
@@ -842,7 +842,7 @@ def _covariance_pass(mach_axis, alpha_axis, beta_axis, cpt, y, sigma, m, wm, mac
                 resid_out[k, i] = r[i]
 
 
-@njit
+@njit(refcounts=False)
 def _step(acc, schur, lam, low, dd, scratch, rhs, dz):
     """Outer step dz = (H' + lam diag H')^-1 v' with H' = H (4.40) or H - Sc (joint), v' alike.
 
@@ -861,7 +861,7 @@ def _step(acc, schur, lam, low, dd, scratch, rhs, dz):
     return True
 
 
-@njit
+@njit(refcounts=False)
 def _invert(hmat, minus, low, dd, scratch, out, e, col):
     """out = (H - minus)^-1 (H, minus (ng, ng)); NaN and False if not positive definite."""
     ng = hmat.shape[0]
@@ -883,7 +883,7 @@ def _copy_acc(src, dst):
     dst[3][:] = src[3]
 
 
-@njit
+@njit(refcounts=False)
 def _scaled_max(f, scale):
     m = 0.0
     for a in range(f.shape[0]):
@@ -891,7 +891,7 @@ def _scaled_max(f, scale):
     return m
 
 
-@njit
+@njit(refcounts=False)
 def _anderson(hz, hf, n_hist, head, f, scale, gram, low, dd, rhs, gam):
     """Anderson-accelerated outer step, in place of ``f`` (Walker & Ni 2011, type II, mixing 1).
 

@@ -1,4 +1,4 @@
-"""The vector-width setting of the kernels (core._jit.allow_512_bit_vectors)."""
+"""The kernels' numba options (core._jit): the vector width and the refcount-free functions."""
 
 import os
 import subprocess
@@ -61,3 +61,36 @@ def test_bad_vector_bits_is_named(value):
     r = _probe(INSTAR_DASK_VECTOR_BITS=value)
     assert r.returncode != 0
     assert f"INSTAR_DASK_VECTOR_BITS={value!r}" in r.stderr and "512" in r.stderr and "256" in r.stderr
+
+
+def _walk(axis, x):  # a loop and branches over an array argument, as the kernels have
+    i = 0
+    while i < axis.shape[0] - 1 and axis[i + 1] <= x:
+        i += 1
+    return i
+
+
+def test_refcounts_false_compiles_without_reference_counting():
+    import numpy as np
+
+    from instar_dask.core._jit import njit
+
+    axis = np.linspace(0.0, 1.0, 11)
+    for refcounts, expect_counts in ((True, True), (False, False)):
+        f = njit(cache=False, refcounts=refcounts)(_walk)
+        assert f(axis, 0.55) == 5
+        ir = f.inspect_llvm(f.signatures[0])
+        assert ("NRT_incref" in ir or "NRT_decref" in ir) == expect_counts
+
+
+def test_refcounts_false_refuses_to_allocate():
+    import numba
+    import numpy as np
+
+    from instar_dask.core._jit import njit
+
+    f = njit(cache=False, refcounts=False)(lambda n: np.zeros(n).sum())
+    with pytest.raises(numba.core.errors.NumbaError, match="NRT required|Only accept returning of array"):
+        f(3)  # the message depends on where numba meets the allocation
+    g = njit(cache=False, refcounts=False)(lambda a: a[:, :].sum())  # views allocate nothing
+    assert g(np.ones((2, 3))) == 6.0
