@@ -125,7 +125,7 @@ def check_tables(ca_mach, ca_alpha, ca_table, mass_t, mass_kg):
     return x, y, tab, mt, mk
 
 
-@njit
+@njit(refcounts=False)
 def mass_at(t, node_t, node_m):
     """Mass [kg] at t: linear between nodes, right-continuous at repeated node times, held outside."""
     n = node_t.shape[0]
@@ -140,7 +140,7 @@ def mass_at(t, node_t, node_m):
     return node_m[i] + w * (node_m[i + 1] - node_m[i])
 
 
-@njit(forceinline=True)
+@njit(forceinline=True, refcounts=False)
 def sigma_ca(mach, cfg):
     """3-sigma relative C_A uncertainty at ``mach`` (linear blend between the two regimes)."""
     lo, hi = cfg[CFG_SIG_MACH_LO], cfg[CFG_SIG_MACH_HI]
@@ -164,14 +164,14 @@ def sigma_slope(mach, lo, hi, rel_lo, rel_hi):
     return rel_lo + (mach - lo) * d, d
 
 
-@njit(forceinline=True)
+@njit(forceinline=True, refcounts=False)
 def sigma_ca_slope(mach, cfg):
     """(sigma_CA(M), d sigma_CA / dM) of :func:`sigma_ca`."""
     return sigma_slope(mach, cfg[CFG_SIG_MACH_LO], cfg[CFG_SIG_MACH_HI], cfg[CFG_SIG_REL_LO],
                        cfg[CFG_SIG_REL_HI])
 
 
-@njit(forceinline=True)
+@njit(forceinline=True, refcounts=False)
 def pinier_ca(ca, mach, g_t, eps, L, cfg):
     """Pinier-dispersed C~_A = C_A + sigma(M) C_A [eps L + (1 - |eps| L) G(t)] (g_t = G(t))."""
     u = sigma_ca(mach, cfg) * ca
@@ -224,7 +224,7 @@ def total_angle(q1, q2, q3, q4, vx, vy, vz, cb):
     return atan2_upper(math.sqrt(v * v + w * w), u), vm
 
 
-@njit(forceinline=True)
+@njit(forceinline=True, refcounts=False)
 def atm_prelude(t, h, rmag, V, a_x, first, P_prev, rho_prev, g_prev, h_prev, M_prev, M_prev2, P0,
                 m, eps, amp, freq, phase, L, cfg):
     """Steps 1-4 of one sample, without branches (a loop of it over cases runs as vector code:
@@ -254,7 +254,7 @@ def atm_prelude(t, h, rmag, V, a_x, first, P_prev, rho_prev, g_prev, h_prev, M_p
     return g, P, M, disp, dispersed, nd, v_gp
 
 
-@njit(forceinline=True)
+@njit(forceinline=True, refcounts=False)
 def mach_iteration(M, nd, v_gp, P, disp, dispersed, j, wy, fy, i_prev, cfg, ca_mach, ca_table):
     """Step 5: the fixed point rho <-> Mach at one sample from the guess M, rho = nd / C~_A(M),
     G(M) = v_gp sqrt(rho), in the alpha_T cell (j, wy, fy) of the C_A table, the Mach cell
@@ -297,7 +297,7 @@ def mach_iteration(M, nd, v_gp, P, disp, dispersed, j, wy, fy, i_prev, cfg, ca_m
     return rho, M, ca, converged, invalid, oot, i
 
 
-@njit(forceinline=True)
+@njit(forceinline=True, refcounts=False)
 def atm_step(t, h, rmag, V, alpha_t, a_x, first, P_prev, rho_prev, g_prev, h_prev, M_prev, M_prev2,
              P0, dmass, eps, amp, freq, phase, L, cfg, mass_t, mass_kg, ca_mach, ca_alpha, ca_table,
              i_prev=-1, j_prev=-1):

@@ -63,7 +63,7 @@ def check_coefficients(coefs):
     return c
 
 
-@njit(forceinline=True)
+@njit(forceinline=True, refcounts=False)
 def scaled_coefficients(C, h):
     """Kernel form (13-tuple) of a (13,) coefficient vector for step ``h`` [s]."""
     g = h / 24.0

@@ -372,7 +372,7 @@ def _flow(y, c, im, lev, LEVER, cb):
     return a_x, rmag, h, alpha_t, vm
 
 
-@njit(forceinline=True)
+@njit(forceinline=True, refcounts=False)
 def _atm_lane(t, first, y, c, im, lev, LEVER, cb, st, par, cfg, mass_t, mass_kg, ca_mach,
               ca_alpha, ca_table):
     """Atmosphere update of one case at one node; st = (P, rho, g, h, Mach, Mach one node
@@ -407,7 +407,7 @@ def _rot_t(q1, q2, q3, q4, x, y, z):
     return _rot(q1, q2, q3, -q4, x, y, z)
 
 
-@njit(forceinline=True)
+@njit(forceinline=True, refcounts=False)
 def _junction(c, y, q0, k):
     """Apply a restart's increment correction ``k`` (18, see junction_corrections) to state y
     (10-tuple); q0 is the attitude at the start of the arc. Returns the new state."""
@@ -436,35 +436,35 @@ def _junction(c, y, q0, k):
             n1 * inv, n2 * inv, n3 * inv, n4 * inv)
 
 
-@njit(forceinline=True)
+@njit(forceinline=True, refcounts=False)
 def _tuple24(c):
     return (c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7], c[8], c[9], c[10], c[11],
             c[12], c[13], c[14], c[15], c[16], c[17], c[18], c[19], c[20], c[21], c[22], c[23])
 
 
-@njit(forceinline=True)
+@njit(forceinline=True, refcounts=False)
 def _tuple9(a):
     return (a[0], a[1], a[2], a[3], a[4], a[5], a[6], a[7], a[8])
 
 
-@njit(forceinline=True)
+@njit(forceinline=True, refcounts=False)
 def _cb_tuple(cb):
     return (cb[0, 0], cb[0, 1], cb[0, 2], cb[1, 0], cb[1, 1], cb[1, 2], cb[2, 0], cb[2, 1], cb[2, 2])
 
 
 # ---------------------------------------------------------------------------------------------
 # one-case kernel (the reference)
-@njit(forceinline=True)
+@njit(forceinline=True, refcounts=False)
 def _row10(A, i):
     return (A[i, 0], A[i, 1], A[i, 2], A[i, 3], A[i, 4], A[i, 5], A[i, 6], A[i, 7], A[i, 8], A[i, 9])
 
 
-@njit(forceinline=True)
+@njit(forceinline=True, refcounts=False)
 def _row8(A, i):
     return (A[i, 0], A[i, 1], A[i, 2], A[i, 3], A[i, 4], A[i, 5], A[i, 6], A[i, 7])
 
 
-@njit
+@njit(refcounts=False)
 def _one_post(k, Y, cur, node_time, node_imu, c, lev, lever_on, cb, out_nodes, jo, atm_nodes, ast,
               par, cfg, mass_t, mass_kg, ca_mach, ca_alpha, ca_table, prof, status):
     """Atmosphere update and output at node k (state in slot cur); returns the next output index."""
@@ -575,7 +575,7 @@ def _navigate_one(node_imu, node_time, seg_nodes, seg_h, seg_corr, x0, coef, C, 
 
 # ---------------------------------------------------------------------------------------------
 # batched AoSoA kernel
-@njit(forceinline=True)
+@njit(forceinline=True, refcounts=False)
 def _ld10(W, o):
     V = LANES
     return (_ld(W, o), _ld(W, o + V), _ld(W, o + 2 * V), _ld(W, o + 3 * V), _ld(W, o + 4 * V),
@@ -583,14 +583,14 @@ def _ld10(W, o):
             _ld(W, o + 9 * V))
 
 
-@njit(forceinline=True)
+@njit(forceinline=True, refcounts=False)
 def _ld8(W, o):
     V = LANES
     return (_ld(W, o), _ld(W, o + V), _ld(W, o + 2 * V), _ld(W, o + 3 * V), _ld(W, o + 4 * V),
             _ld(W, o + 5 * V), _ld(W, o + 6 * V), _ld(W, o + 7 * V))
 
 
-@njit(forceinline=True)
+@njit(forceinline=True, refcounts=False)
 def _ld24(W, o):
     V = LANES
     return (_ld(W, o), _ld(W, o + V), _ld(W, o + 2 * V), _ld(W, o + 3 * V), _ld(W, o + 4 * V),
@@ -601,7 +601,7 @@ def _ld24(W, o):
             _ld(W, o + 21 * V), _ld(W, o + 22 * V), _ld(W, o + 23 * V))
 
 
-@njit(forceinline=True)
+@njit(forceinline=True, refcounts=False)
 def _st18(W, oy, of, r):
     V = LANES
     for j in range(10):
@@ -610,7 +610,7 @@ def _st18(W, oy, of, r):
         _st(W, of + j * V, r[10 + j])
 
 
-@njit(forceinline=True)
+@njit(forceinline=True, refcounts=False)
 def _pece_blocks(W, b0, b1, Y0, Y1, Y2, F0, F1, F2, S, im, lev, LEVER, SAME_A):
     """One P-E-C-E step of blocks [b0, b1): slots (Y0, F0) = k, (Y1, F1) = k-1, (Y2, F2) = k-2;
     the result overwrites slot 2. Slot rows are compile-time constants at every call site."""
@@ -625,7 +625,7 @@ def _pece_blocks(W, b0, b1, Y0, Y1, Y2, F0, F1, F2, S, im, lev, LEVER, SAME_A):
             _st18(W, o + Y2 * V, o + F2 * V, r)
 
 
-@njit
+@njit(refcounts=False)
 def _blk_init(W, b0, b1, x0, coef, atm_par):
     V = LANES
     for b in range(b0, b1):
@@ -644,7 +644,7 @@ def _blk_init(W, b0, b1, x0, coef, atm_par):
                 W[o + (Q0_ROW + j) * V] = x0[i, 6 + j]
 
 
-@njit
+@njit(refcounts=False)
 def _blk_start(W, b0, b1, cur, n0, node_imu, lev, lever_on, corr, restart):
     """Segment start: state of slot ``cur`` (junction-corrected at a restart) -> slot 2 and
     its derivative there."""
@@ -666,7 +666,7 @@ def _blk_start(W, b0, b1, cur, n0, node_imu, lev, lever_on, corr, restart):
                 W[o + (F_ROW[2] + j) * V] = f[j]
 
 
-@njit
+@njit(refcounts=False)
 def _blk_rk4(W, b0, b1, src, dst, h, im0, im1, lev, lever_on):
     V = LANES
     for b in range(b0, b1):
@@ -707,7 +707,7 @@ ATM_ACTIVE, ATM_CONVERGED, ATM_INVALID, ATM_FALLBACK = 0.0, 1.0, 2.0, 3.0  # XS_
 ATM_MISS = 4.0  # pass 1b: the lane's held cell is not this node's
 
 
-@njit(forceinline=True)
+@njit(forceinline=True, refcounts=False)
 def _atm_flow(W, X, b0, b1, cur, t, first, im, mb, lev, LEVER, cb, cfg):
     """Pass 1a (vector code): a_x, h, g, |V|, alpha_T, and atm_step's own prelude
     (``atmosphere.atm_prelude``: P, rho C_A (nd), V / sqrt(gamma P), the C_A dispersion
@@ -742,7 +742,7 @@ def _atm_flow(W, X, b0, b1, cur, t, first, im, mb, lev, LEVER, cb, cfg):
             _st(X, XS_AT * NG + s, alpha_t)
 
 
-@njit(forceinline=True)
+@njit(forceinline=True, refcounts=False)
 def _atm_hold(X, s, i, jc, ca_mach, ca_alpha, ca_table):
     """(scalar) Lane s holds Mach cell i of the C_A table by the alpha_T cells around jc."""
     NG = GROUP_LANES
@@ -761,7 +761,7 @@ def _atm_hold(X, s, i, jc, ca_mach, ca_alpha, ca_table):
     X[XS_HI * NG + s] = 1.0 if i == ca_mach.shape[0] - 2 else 0.0
 
 
-@njit(forceinline=True)
+@njit(forceinline=True, refcounts=False)
 def _atm_enter(X, s, i, j, jc, wy, ca_mach, ca_alpha, ca_table):
     """(scalar) Lane s enters Mach cell i at alpha_T cell j, weight wy: its C_A values there
     (atm_step's expressions) and the cell held around alpha_T cell jc (:func:`_atm_hold`)."""
@@ -775,7 +775,7 @@ def _atm_enter(X, s, i, j, jc, wy, ca_mach, ca_alpha, ca_table):
     X[XS_I * NG + s] = i
 
 
-@njit(forceinline=True)
+@njit(forceinline=True, refcounts=False)
 def _atm_cells(W, X, b0, b1, ca_mach, ca_alpha, ca_table):
     """Pass 1b: the alpha_T cell and the C_A values of the lane's Mach cell there. Vector code
     for the lanes whose alpha_T lies strictly inside the three alpha_T cells they hold (the
@@ -852,7 +852,7 @@ def _in_cell(M, xa, xb, at_lo, at_hi):
     return (xa <= M and M < xb) or (at_lo and M < xa) or (at_hi and M >= xb)
 
 
-@njit(forceinline=True)
+@njit(forceinline=True, refcounts=False)
 def _atm_relocate(X, n, ca_mach, ca_alpha, ca_table):
     """(scalar) Every active lane of [0, n) whose Mach iterate lies outside its C_A cell (or
     that has none, cell -1) moves to the cell ``locate_from`` finds for that Mach, at the same
@@ -878,7 +878,7 @@ def _atm_relocate(X, n, ca_mach, ca_alpha, ca_table):
     return n_fallback
 
 
-@njit(forceinline=True)
+@njit(forceinline=True, refcounts=False)
 def _atm_iterate(X, n, cfg, ca_mach, ca_alpha, ca_table):
     """Pass 2 (vector code): atm_step's Mach iteration for lanes [0, n), each in its C_A cell;
     after an iteration in which an iterate left its cell, :func:`_atm_relocate` moves it. A
@@ -947,7 +947,7 @@ def _atm_iterate(X, n, cfg, ca_mach, ca_alpha, ca_table):
     return n_fallback
 
 
-@njit(forceinline=True)
+@njit(forceinline=True, refcounts=False)
 def _atm_fallback(X, n, cfg, ca_mach, ca_table):
     """Pass 3a (scalar): atm_step's own iteration (``mach_iteration``) from the guess, for the
     lanes in [0, n) whose iterate had no cell (ATM_FALLBACK: a NaN Mach)."""
@@ -967,7 +967,7 @@ def _atm_fallback(X, n, cfg, ca_mach, ca_table):
         X[XS_STATE * NG + s] = ATM_CONVERGED if converged else (ATM_INVALID if invalid else ATM_ACTIVE)
 
 
-@njit(forceinline=True)
+@njit(forceinline=True, refcounts=False)
 def _atm_store(W, X, b0, b1, cfg):
     """Pass 3b (vector code): T = P M / (rho R), q = rho V^2 / 2, the lanes' atmosphere state
     into W and the status counts."""
@@ -1000,7 +1000,7 @@ def _atm_store(W, X, b0, b1, cfg):
             _st(X, c + 3 * NG, _ld(X, c + 3 * NG) + (1.0 if state == ATM_INVALID else 0.0))
 
 
-@njit(forceinline=True)
+@njit(forceinline=True, refcounts=False)
 def _blk_atm(W, X, b0, b1, cur, t, first, im, lev, LEVER, cb, cfg, mass_t, mass_kg, ca_mach,
              ca_alpha, ca_table):
     """The atmosphere update of blocks [b0, b1) at one node: the passes above."""
@@ -1015,7 +1015,7 @@ def _blk_atm(W, X, b0, b1, cur, t, first, im, lev, LEVER, cb, cfg, mass_t, mass_
     _atm_store(W, X, b0, b1, cfg)
 
 
-@njit
+@njit(refcounts=False)
 def _blk_post(k, W, X, b0, b1, cur, node_time, node_imu, lev, lever_on, cb, out_nodes, jo, atm_nodes,
               cfg, mass_t, mass_kg, ca_mach, ca_alpha, ca_table, prof, status):
     """Atmosphere update and output at node k for blocks [b0, b1); returns the next output index."""
