@@ -94,3 +94,13 @@ def test_refcounts_false_refuses_to_allocate():
         f(3)  # the message depends on where numba meets the allocation
     g = njit(cache=False, refcounts=False)(lambda a: a[:, :].sum())  # views allocate nothing
     assert g(np.ones((2, 3))) == 6.0
+
+
+def test_the_hot_kernels_stay_free_of_reference_counts():
+    """The per-time and per-node work: with counts the FADS estimator ran 2.3x slower."""
+    from instar_dask.core import aero, atmosphere, fads, navigation
+
+    hot = (fads._inner_pass, fads._inner, fads._covariance_pass, fads.port_model, fads.chol_solve4,
+           aero.locate_from, atmosphere.atm_step, navigation._blk_post, navigation._blk_atm,
+           navigation._atm_iterate, navigation._pece_blocks)
+    assert [f.__name__ for f in hot if f.targetoptions.get("_nrt", True)] == []
