@@ -146,34 +146,39 @@ def _kernel_vector_bits(cpu_bits: int) -> int:
     return 512 if _jit.WIDE_VECTORS else min(cpu_bits, 256)
 
 
-def _add_chain(n, x, y):
+def _mul_xor_chain(n, x, k, y):
     for _ in range(n):
-        x = x + y
-        x = x + y
-        x = x + y
-        x = x + y
+        x = (x * k) ^ y
+        x = (x * k) ^ y
+        x = (x * k) ^ y
+        x = (x * k) ^ y
     return x
 
 
-def measure_clock_ghz(vendor: str = "AuthenticAMD", repeats: int = 40) -> tuple[float, int]:
-    """Core clock [GHz] from a dependent floating-point add chain (latency-bound loop).
+CHAIN_CYCLES = 4  # one link of the chain: 64-bit imul (3 cycles) + xor (1)
 
-    Assumes the scalar add latency: 3 cycles on AMD Zen, 4 on recent Intel cores. Short runs,
-    best of many, so that a busy machine (another process on the core) does not lower it.
-    Returns (GHz, assumed latency).
+
+def measure_clock_ghz(repeats: int = 40) -> float:
+    """Core clock [GHz] from a dependent integer multiply-xor chain (latency-bound loop).
+
+    Each link is a 64-bit multiply (3-cycle latency on every Intel Core since Core 2 and every
+    AMD Zen) and an xor (1 cycle), which no compiler can fold. A floating-point add chain
+    would depend on the add latency, which differs between cores (4 cycles on Skylake, 2 on
+    Golden Cove, 3 on Zen). Short runs, best of many, so that a busy machine (another
+    process on the core) does not lower it.
     """
     import numba
 
-    chain = numba.njit(cache=False, nogil=True)(_add_chain)
-    chain(10, 1.0, 1e-9)
-    lat = 3 if vendor == "AuthenticAMD" else 4
+    chain = numba.njit(cache=False, nogil=True)(_mul_xor_chain)
+    k = 0x9E3779B97F4A7C15 - 2**64  # odd 64-bit constant: the product never collapses to 0
+    chain(10, 1, k, 5)
     n = 1_000_000
     best = math.inf
     for _ in range(repeats):
         t = time.perf_counter()
-        chain(n, 1.0, 1e-9)
+        chain(n, 1, k, 5)
         best = min(best, time.perf_counter() - t)
-    return 4 * n * lat / best / 1e9, lat
+    return 4 * n * CHAIN_CYCLES / best / 1e9
 
 
 def _mul_add_streams(n, y, a):
@@ -505,7 +510,7 @@ def run_bench(imu=None, cases: int = 256, seconds_budget: float = 40.0, *, numpy
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
     info = cpu_info()
     cores = info["cores"] if threads is None else int(threads)
-    clock, lat = measure_clock_ghz(info["vendor"])
+    clock = measure_clock_ghz()
     fp1 = measure_fp_throughput(1)
     fp_all = measure_fp_throughput(cores) if cores > 1 else fp1
     fma1 = measure_fp_throughput(1, fused=True)
@@ -566,7 +571,7 @@ def run_bench(imu=None, cases: int = 256, seconds_budget: float = 40.0, *, numpy
         "kernel_vector_bits": _kernel_vector_bits(info["vector_bits"]),
         "vector_bits": info["vector_bits"],
         "clock_ghz": clock,
-        "clock_source": f"measured: dependent add chain, {lat}-cycle add latency assumed",
+        "clock_source": f"measured: dependent integer multiply-xor chain, {CHAIN_CYCLES} cycles per link",
         "max_mhz_lscpu": info["max_mhz"],
         "fma_flops_per_cycle": info["fma_flops_per_cycle"],
         "peak_gflops_per_core": peak,
