@@ -171,16 +171,17 @@ def run_block(spec: BlockSpec) -> dict:
         status[~keep, 1:] = 0  # what the scoring pass (no atmosphere) reports for dropped cases
         code = status_code(status, res.status_names)
         if keep.any():
-            profiles = res.profiles.copy()
-            profiles[~keep] = np.nan
+            profiles = res.profiles.transpose(2, 0, 1).copy()  # (quantity, case, time), as below
+            profiles[:, ~keep] = np.nan
             quantities = res.quantities
     elif keep is not None and keep.any():
         # second pass for the kept cases only: profiles at the output cadence (+ atmosphere)
         _, ra, _ = compute_block(spec, cases[keep], atmosphere=with_atm)
         if not np.array_equal(ra.final_state, res.final_state[keep]):
             raise RuntimeError("trajectory changed between the scoring and the profile pass (kernel bug)")
-        profiles = np.full((cases.size,) + ra.profiles.shape[1:], np.nan)
-        profiles[keep] = ra.profiles
+        # one contiguous (case, time) array per quantity: zarr then encodes without a copy
+        profiles = np.full((ra.profiles.shape[2], cases.size, ra.profiles.shape[1]), np.nan)
+        profiles[:, keep] = ra.profiles.transpose(2, 0, 1)
         quantities = ra.quantities
         status[keep] = ra.status
         code = status_code(status, res.status_names)
@@ -201,7 +202,7 @@ def run_block(spec: BlockSpec) -> dict:
                                          dtype=np.uint64)
     if profiles is not None:
         for j, q in enumerate(quantities):
-            data[f"profiles/{q}"] = profiles[:, :, j]
+            data[f"profiles/{q}"] = profiles[j]
     store.write_block(spec.cube, spec.iteration, spec.start, data, spec.flag_dir, spec.block)
     return {"block": spec.block, "n": int(cases.size), "valid": int(valid.sum()),
             "compute_s": t1 - t0, "compute_cpu_s": c1 - c0, "task_s": time.perf_counter() - t0,
