@@ -78,6 +78,7 @@ class DispersionConfig:
     cp: bool = False  # Cp-table grid perturbation for FADS (per-case seed stored, tables built in the task)
     cp_rel_3sigma: float = 0.02  # 3-sigma relative perturbation of every Cp grid value (method.md §7)
     cp_common_rel_3sigma: float = 0.0  # 3-sigma of one factor on all of a case's Cp tables [choice]
+    cp_correlation_points: float = 0.0  # correlation length of the per-point draws, grid points [choice]
 
 
 @dataclass(frozen=True)
@@ -173,7 +174,8 @@ CHOICES = {
 POSITIVE = {"fads.block_size", "fads.sigma_p_pa", "iterations.first_cases", "iterations.cases", "iterations.max_iterations", "iterations.block_size",
             "navigation.output_cadence_s", "atmosphere.mach_tolerance", "atmosphere.max_iterations"}
 NON_NEGATIVE = {"fads.qbar_threshold_pa", "fads.sigma_p_rel", "fads.max_outer", "fads.anderson_depth", "navigation.coast_step_s", "downselect.radius_m", "dispersions.imu_sigma_scale", "seed",
-                "dispersions.ca_L", "dispersions.cp_rel_3sigma", "dispersions.cp_common_rel_3sigma"}
+                "dispersions.ca_L", "dispersions.cp_rel_3sigma", "dispersions.cp_common_rel_3sigma",
+                "dispersions.cp_correlation_points"}
 
 
 def _plain(x):

@@ -124,6 +124,7 @@ class FadsSettings:
     gas_constant_j_kg_k: float = MARS_R_SPECIFIC_J_KG_K
     cp_rel_3sigma: float = 0.02  # Cp table dispersion of estimate_batch (method.md §7)
     cp_common_rel_3sigma: float = 0.0  # and its common factor (sampling.perturb_cp_table)
+    cp_correlation_points: float = 0.0  # and its correlation length in grid points (ditto)
 
     def __post_init__(self):
         for name, n in (("local_sigma", 4), ("local_tolerance", 4), ("global_initial", 3),
@@ -141,7 +142,7 @@ class FadsSettings:
             if getattr(self, name) not in allowed:
                 raise ConfigError(f"fads.{name}: expected one of {allowed}, got {getattr(self, name)!r}")
         for name in ("qbar_threshold_pa", "sigma_p_pa", "sigma_p_rel", "noise_floor_pa", "cp_rel_3sigma",
-                     "cp_common_rel_3sigma"):
+                     "cp_common_rel_3sigma", "cp_correlation_points"):
             if not getattr(self, name) >= 0:
                 raise ConfigError(f"fads.{name}: must be >= 0, got {getattr(self, name)!r}")
         if not self.sigma_p_pa > 0:
@@ -630,7 +631,7 @@ def estimate_batch(time, pressure, tables, x_start, p_inf, *, velocity=None, tem
     (n_case, n, 7) per case (e.g. noise draws); ``sigma`` (n, 7) or (n_case, n, 7).
     ``cp_seeds`` (n_case,) int: case i's Cp tables are
     ``sampling.perturb_cp_table(tables.cp, cp_seeds[i], settings.cp_rel_3sigma,
-    settings.cp_common_rel_3sigma)``, built
+    settings.cp_common_rel_3sigma, settings.cp_correlation_points)``, built
     inside the loop (one at a time); None = the undispersed tables for every case.
     ``z_apriori`` as in :func:`estimate`, shared by every case.
     Case i's result equals ``estimate`` with the same inputs bit for bit.
@@ -663,7 +664,7 @@ def estimate_batch(time, pressure, tables, x_start, p_inf, *, velocity=None, tem
     res = []
     for i in range(n_case):
         cp = tables.cp if cp_seeds is None else perturb_cp_table(tables.cp, int(cp_seeds[i]), s.cp_rel_3sigma,
-                                                                       s.cp_common_rel_3sigma)
+                                                                       s.cp_common_rel_3sigma, s.cp_correlation_points)
         kw = {k: (None if v is None else v[i]) for k, v in prof.items()}
         res.append(estimate(t, y[i], tables, x0[i], pinf[i], sigma=sig[i], cp=cp, settings=s,
                             z_apriori=z_apriori, **kw))

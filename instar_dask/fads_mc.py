@@ -52,7 +52,8 @@ def settings_from_config(fc, disp=None):
     from instar_dask.fads import FadsSettings
 
     cp = {} if disp is None else {"cp_rel_3sigma": disp.cp_rel_3sigma,
-                                  "cp_common_rel_3sigma": disp.cp_common_rel_3sigma}
+                                  "cp_common_rel_3sigma": disp.cp_common_rel_3sigma,
+                                  "cp_correlation_points": disp.cp_correlation_points}
     return FadsSettings(mach_mode=fc.mach_mode, noise_mode=fc.noise_mode, qbar_threshold_pa=fc.qbar_threshold_pa,
                         sigma_p_pa=fc.sigma_p_pa, sigma_p_rel=fc.sigma_p_rel, outer_mode=fc.outer_mode,
                         max_outer=fc.max_outer, anderson_depth=fc.anderson_depth, allow_missing_ports=fc.allow_missing_ports, **cp)
@@ -234,7 +235,8 @@ def run_stage(store, plan, k: int, gauss, client, log) -> None:
     ds.attrs.update({"iteration": k, "tasks_wall_s": tasks_wall, "cpu_s": float(sum(r["cpu_s"] for r in res)),
                      "observations": int(obs.time.size), "qbar_threshold_pa": s.qbar_threshold_pa,
                      "noise_mode": s.noise_mode, "noise_dispersion": int(cfg.noise_dispersion),
-                     "cp_rel_3sigma": s.cp_rel_3sigma, "cp_common_rel_3sigma": s.cp_common_rel_3sigma, "mach_mode": s.mach_mode, "outer_mode": s.outer_mode})
+                     "cp_rel_3sigma": s.cp_rel_3sigma, "cp_common_rel_3sigma": s.cp_common_rel_3sigma,
+                     "cp_correlation_points": s.cp_correlation_points, "mach_mode": s.mach_mode, "outer_mode": s.outer_mode})
     # Table 4.6 form for the first case (its consider sigma at the first observation time)
     fc = {v: np.asarray(a.values) for v, a in
           xr.open_zarr(store.cube, group="fads/cases", consolidated=False, chunks=None).isel(fcase=0).data_vars.items()}

@@ -179,9 +179,17 @@ def fads_noise_rng(seed: int, iteration: int, case: int) -> np.random.Generator:
 
 
 def perturb_cp_table(cp: np.ndarray, table_seed: int, rel_3sigma: float = 0.02,
-                     common_rel_3sigma: float = 0.0) -> np.ndarray:
+                     common_rel_3sigma: float = 0.0, correlation_points: float = 0.0) -> np.ndarray:
     """One case's dispersed Cp tables: every grid value times (1 + N(0, (rel_3sigma/3)^2)),
     independently (method.md §7); built inside the task from the case's seed, never stored.
+
+    ``cp``: (port, Mach, alpha, beta). ``correlation_points`` > 0 correlates the draws of
+    neighbouring grid values of each port's table: the same white-noise draws are smoothed
+    along the Mach, alpha and beta axes by a Gaussian of that standard deviation in grid points
+    (correlation ~ exp(-k^2 / (4 L^2)) at a lag of k points), then rescaled so each value's
+    relative 3-sigma is still ``rel_3sigma`` [choice, 0 = independent, as the spec says]. At
+    the aerodatabase's 1-degree alpha grid the independent draws make the table's slopes
+    mostly noise (pipelines/README.md); 2-3 points keep them physical.
 
     ``common_rel_3sigma`` > 0 also multiplies the whole table set (every port, every grid
     point) by one factor (1 + N(0, (common_rel_3sigma/3)^2)) drawn after the grid values from
@@ -190,7 +198,30 @@ def perturb_cp_table(cp: np.ndarray, table_seed: int, rel_3sigma: float = 0.02,
     one onto q) [choice, off by default].
     """
     rng = np.random.default_rng(np.random.SeedSequence(table_seed))
-    out = cp * (1.0 + (rel_3sigma / 3.0) * rng.standard_normal(cp.shape))
+    z = rng.standard_normal(cp.shape)
+    if correlation_points > 0.0:
+        z = correlated_unit_normal(z, correlation_points, axes=tuple(range(1, cp.ndim)))
+    out = cp * (1.0 + (rel_3sigma / 3.0) * z)
     if common_rel_3sigma > 0.0:
         out *= 1.0 + (common_rel_3sigma / 3.0) * rng.standard_normal()
+    return out
+
+
+def correlated_unit_normal(z: np.ndarray, length: float, axes: tuple[int, ...]) -> np.ndarray:
+    """White unit-normal draws ``z`` smoothed along ``axes`` by a Gaussian of standard
+    deviation ``length`` (in samples; mirror-reflected at the edges), each value rescaled to
+    unit variance again: a stationary field with correlation exp(-k^2 / (4 length^2)) at lag k
+    away from the edges."""
+    from scipy.ndimage import gaussian_filter1d
+
+    out = z
+    for ax in axes:
+        n = z.shape[ax]
+        # the filter as a matrix (row i: the weights of output i); its row norms are the
+        # standard deviations of the smoothed unit draws, which vary near the edges
+        K = gaussian_filter1d(np.eye(n), length, axis=0, mode="reflect")
+        out = gaussian_filter1d(out, length, axis=ax, mode="reflect")
+        shape = [1] * z.ndim
+        shape[ax] = n
+        out = out / np.sqrt(np.sum(K * K, axis=1)).reshape(shape)
     return out

@@ -324,15 +324,18 @@ def test_mach_from_velocity_and_temperature_agrees_with_mach_from_pressures(tabl
                       settings=FadsSettings(mach_mode="velocity"))
 
 
-def test_batch_case_equals_the_single_case_bit_for_bit(tables, arc):
+@pytest.mark.parametrize("corr", [0.0, 2.0])
+def test_batch_case_equals_the_single_case_bit_for_bit(tables, arc, corr):
+    """estimate_batch builds case i's tables from its seed (and the settings' Cp dispersion,
+    correlated or not) exactly as perturb_cp_table does."""
     from instar_dask.sampling import perturb_cp_table
 
     rows = slice(0, None, 8)
     tt, y = arc["time"][rows], newtonian(tables, arc, arc["z"], rows)
     p_inf = np.stack([arc["pressure"][rows], 1.01 * arc["pressure"][rows], 0.99 * arc["pressure"][rows]])
-    s = FadsSettings(noise_mode="apriori")
+    s = FadsSettings(noise_mode="apriori", cp_correlation_points=corr)
     b = fads.estimate_batch(tt, y, tables, x_start(arc), p_inf, cp_seeds=[7, 8, 9], settings=s)
-    one = fads.estimate(tt, y, tables, x_start(arc), p_inf[1], cp=perturb_cp_table(tables.cp, 8, 0.02),
+    one = fads.estimate(tt, y, tables, x_start(arc), p_inf[1], cp=perturb_cp_table(tables.cp, 8, 0.02, 0.0, corr),
                         settings=s)
     case = b.case(1)
     for k in ("x", "p_consider", "p_noise", "z", "gamma_z", "residuals", "status"):

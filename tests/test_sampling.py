@@ -75,3 +75,44 @@ def test_cp_table_common_factor_is_shared_by_every_point_and_keeps_the_grid_draw
     assert abs(3 * f.std() / 0.03 - 1.0) < 4 / np.sqrt(2 * n)
     assert stats.normaltest(f).pvalue > 1e-3
     np.testing.assert_array_equal(perturb_cp_table(cp, 5, 0.02, 0.0), perturb_cp_table(cp, 5, 0.02))
+
+
+def test_cp_table_correlated_draws_keep_the_3_sigma_and_have_gaussian_correlation():
+    """The optional correlation length L (grid points): each value's relative 3-sigma is still
+    2 %, edges included (tolerance: 4.5 standard errors of a std over n cases, and 2 % on the
+    mean over points); the draws of points k apart along an axis correlate as
+    exp(-k^2 / (4 L^2)) away from the edges (the autocorrelation of Gaussian-smoothed white
+    noise; +-0.02); the port axis stays independent; L = 0 gives the independent draws bit
+    for bit and a table is rebuilt from its seed alone."""
+    L, n = 2.0, 600
+    cp = np.full((3, 24, 30, 9), 1.5)
+    rel = np.stack([perturb_cp_table(cp, cp_table_seed(4, 0, c), 0.02, 0.0, L) / cp - 1.0 for c in range(n)])
+    ratio = 3 * rel.std(axis=0) / 0.02
+    assert abs(ratio.mean() - 1.0) < 0.02
+    assert np.abs(ratio - 1.0).max() < 4.5 / np.sqrt(2 * n) * 1.6  # max over 6,480 correlated points
+    for edge in (ratio[:, 0], ratio[:, -1], ratio[:, :, 0], ratio[:, :, -1], ratio[..., 0], ratio[..., -1]):
+        assert abs(edge.mean() - 1.0) < 0.04
+
+    def corr(a, b):
+        return float(np.mean(a * b) / np.sqrt(np.mean(a * a) * np.mean(b * b)))
+
+    inner = (slice(None), slice(None), slice(8, 16), slice(10, 20), slice(3, 6))
+    for k in (1, 2, 4):
+        for axis in (2, 3):
+            sh = [slice(None)] * 5
+            sh[axis] = slice(inner[axis].start + k, inner[axis].stop + k)
+            sh = tuple(s if i == axis else inner[i] for i, s in enumerate(sh))
+            assert abs(corr(rel[inner], rel[sh]) - np.exp(-k * k / (4 * L * L))) < 0.02, (k, axis)
+    assert abs(corr(rel[:, 0], rel[:, 1])) < 0.02  # two ports
+    s = cp_table_seed(4, 0, 7)
+    np.testing.assert_array_equal(perturb_cp_table(cp, s, 0.02, 0.0, L), cp * (1 + rel[7]))
+    np.testing.assert_array_equal(perturb_cp_table(cp, s, 0.02, 0.0, 0.0), perturb_cp_table(cp, s, 0.02))
+
+
+def test_cp_correlation_length_is_a_checked_config_field():
+    from instar_dask.config import parse_config
+    from instar_dask.errors import ConfigError
+
+    assert parse_config({"dispersions": {"cp_correlation_points": 2.5}}).dispersions.cp_correlation_points == 2.5
+    with pytest.raises(ConfigError, match=r"dispersions\.cp_correlation_points"):
+        parse_config({"dispersions": {"cp_correlation_points": -1.0}})
