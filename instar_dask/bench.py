@@ -161,7 +161,7 @@ CHAIN_CYCLES = 4  # one link of the chain: 64-bit imul (3 cycles) + xor (1)
 def measure_clock_ghz(repeats: int = 40) -> float:
     """Core clock [GHz] from a dependent integer multiply-xor chain (latency-bound loop).
 
-    Each link is a 64-bit multiply (3-cycle latency on every Intel Core since Core 2 and every
+    Each link is a 64-bit multiply (3-cycle latency on Intel P-cores since Nehalem and on every
     AMD Zen) and an xor (1 cycle), which no compiler can fold. A floating-point add chain
     would depend on the add latency, which differs between cores (4 cycles on Skylake, 2 on
     Golden Cove, 3 on Zen). Short runs, best of many, so that a busy machine (another
