@@ -1110,8 +1110,9 @@ FADS_CA = (("ca_aerodb_instar", "aerodatabase at INSTAR (M, α_T)", "C0"),
            ("ca_meads", "C_A,MEADS = −m a_x / (S q∞,MEADS)", "C2"))
 
 
-def _fads_section(fads, summary, out: Path):
-    """Figures and sentences of the FADS part; ``fads`` is a Dataset of (stat, time) variables or None."""
+def _fads_section(fads, summary, out: Path, dispersions=None):
+    """Figures and sentences of the FADS part; ``fads`` is a Dataset of (stat, time) variables or None;
+    ``dispersions`` the run's [dispersions] config (None: unknown)."""
     if fads is None:
         return [], ["No FADS results in this run: the store has no <code>fads</code> group, so the FADS "
                     "estimates and the three-way C_A comparison are not shown."]
@@ -1177,6 +1178,15 @@ def _fads_section(fads, summary, out: Path):
     else:
         notes.append("The fads group has fewer than two of the C_A estimates (ca_meads, ca_aerodb_meads, "
                      "ca_aerodb_instar), so no C_A comparison is drawn.")
+    d = dispersions
+    if d is not None and d.cp and d.cp_rel_3sigma > 0 and not getattr(d, "cp_correlation_points", 0.0) > 0:
+        notes.append(f"This run's Cp tables were dispersed independently at every grid point "
+                     f"(3&sigma; = {100 * d.cp_rel_3sigma:g} %). Such draws make a dispersed table's slopes partly "
+                     "noise (on the bundled MSL-like tables, with 1&deg; steps in &alpha;, mostly noise), so the "
+                     "estimator's own per-case 1&sigma; is smaller than the tables' uncertainty allows, and at "
+                     "about 1 % of the times a case lands on a cell-scale local solution. Read the Monte Carlo "
+                     "bands, not the per-case 1&sigma; (pipelines/README.md: what the per-point Cp draws do to "
+                     "the FADS estimate).")
     return figs, notes
 
 
@@ -1366,7 +1376,7 @@ def write_report(run_path, out_dir, *, max_scatter_points: int = MAX_SCATTER_POI
 
     # 6. FADS
     fads = run.tree["fads"].to_dataset() if "fads" in run.tree.children else None
-    figs, notes = _fads_section(fads, summ, out)
+    figs, notes = _fads_section(fads, summ, out, run.config.dispersions if run.config is not None else None)
     sections.append(("fads", "6. FADS and the three-way C_A comparison", figs, [f"<p>{n}</p>" for n in notes]))
 
     # assemble

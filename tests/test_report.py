@@ -246,6 +246,13 @@ def test_fads_section_degrades_and_draws_when_present(tmp_path):
     assert all((tmp_path / f.name).is_file() for f in figs) and not notes
     figs, notes = report._fads_section(xr.Dataset({"x": ("n", np.zeros(3))}), summary, tmp_path)
     assert figs == [] and "no (stat, time) statistics" in notes[0]
+    # the caveat on independent per-point Cp draws, only when the run used them
+    from instar_dask.config import DispersionConfig
+
+    for disp, shown in ((DispersionConfig(cp=True), True), (DispersionConfig(cp=True, cp_correlation_points=2.0), False),
+                        (DispersionConfig(cp=False), False), (None, False)):
+        _, notes = report._fads_section(fads, summary, tmp_path, disp)
+        assert any("dispersed independently at every grid point" in n for n in notes) == shown, disp
 
 
 def test_report_uses_no_pyplot_and_no_zarr():
