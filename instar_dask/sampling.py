@@ -189,7 +189,8 @@ def perturb_cp_table(cp: np.ndarray, table_seed: int, rel_3sigma: float = 0.02,
     (correlation ~ exp(-k^2 / (4 L^2)) at a lag of k points), then rescaled so each value's
     relative 3-sigma is still ``rel_3sigma`` [choice, 0 = independent, as the spec says]. At
     the aerodatabase's 1-degree alpha grid the independent draws make the table's slopes
-    mostly noise (pipelines/README.md); 2-3 points keep them physical.
+    mostly noise; 2-3 points make the dispersed tables smooth, which moves the FADS angles far
+    more (pipelines/README.md has both Monte Carlos).
 
     ``common_rel_3sigma`` > 0 also multiplies the whole table set (every port, every grid
     point) by one factor (1 + N(0, (common_rel_3sigma/3)^2)) drawn after the grid values from
