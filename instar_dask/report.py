@@ -1179,7 +1179,7 @@ def _fads_section(fads, summary, out: Path, dispersions=None):
         notes.append("The fads group has fewer than two of the C_A estimates (ca_meads, ca_aerodb_meads, "
                      "ca_aerodb_instar), so no C_A comparison is drawn.")
     d = dispersions
-    if d is not None and d.cp and d.cp_rel_3sigma > 0 and not getattr(d, "cp_correlation_points", 0.0) > 0:
+    if d is not None and d.cp and d.cp_rel_3sigma > 0 and d.cp_correlation_points == 0:
         notes.append(f"This run's Cp tables were dispersed independently at every grid point "
                      f"(3&sigma; = {100 * d.cp_rel_3sigma:g} %). Such draws make a dispersed table's slopes partly "
                      "noise (on the bundled MSL-like tables, with 1&deg; steps in &alpha;, mostly noise), so the "
