@@ -99,6 +99,10 @@ class DownselectConfig:
     mode: str = "uniform"  # "uniform" sphere of radius R, or "gaussian" with 3 sigma = R
     radius_m: float = 0.0  # 0: the flight's landing_uncertainty
     policy: str = "instar"  # "instar": the dissertation's update (eq. 4.24-4.25); "smc": the weighted posterior
+    # the landing point's noise term (problems.imu_noise): "none", or "imu": Sigma from a noise-only Monte
+    # Carlo of the nominal over landing_noise_samples realisations of the IMU's noise law
+    landing_noise: str = "none"
+    landing_noise_samples: int = 64
 
 
 @dataclass(frozen=True)
@@ -286,6 +290,7 @@ CHOICES = {
     "downselect.policy": ("instar", "smc"),
     "smc.proposal": ("subspace", "gaussian", "student_t", "beaumont"),
     "downselect.constraint": ("landing_site", "none"),
+    "downselect.landing_noise": ("none", "imu"),
     "storage.keep_profiles": ("valid", "all", "none"),
     "atmosphere.out_of_table": ("clamp", "fail"),
     "fads.mach_mode": ("pressure", "velocity"),
@@ -315,6 +320,7 @@ RANGES = {
     "dispersions.cp_common_rel_3sigma": (0.0, 0.5, "a relative 3-sigma (0.02 = 2 %)"),
     "dispersions.cp_correlation_points": (0.0, 100.0, "a correlation length in grid points"),
     "downselect.radius_m": (0.0, 1e6, "metres (0: the flight's landing_uncertainty)"),
+    "downselect.landing_noise_samples": (8, 100_000, "IMU-noise realisations"),
     "iterations.first_cases": (1, 10**9, "cases"),
     "iterations.cases": (1, 10**9, "cases"),
     "iterations.max_iterations": (1, 1000, "iterations"),
@@ -494,6 +500,11 @@ def _check_combinations(cfg: RunConfig) -> None:
     if cal.flights and cfg.downselect.constraint == "none":
         raise ConfigError('calibration.flights with downselect.constraint = "none": a calibration study scores '
                           "each flight against its measured site; give a constraint")
+    if cfg.downselect.landing_noise != "none" and (cfg.downselect.constraint != "landing_site"
+                                                   or cfg.problem.kind != "msl_strapdown"):
+        raise ConfigError(f'downselect.landing_noise = "{cfg.downselect.landing_noise}": the IMU-noise term of the '
+                          'landing point needs constraint = "landing_site" and problem.kind = "msl_strapdown" (got '
+                          f'"{cfg.downselect.constraint}", "{cfg.problem.kind}"); set landing_noise = "none"')
     if cfg.downselect.policy == "smc" and cfg.downselect.constraint == "none":
         raise ConfigError('downselect.policy = "smc" with constraint = "none": the weighted posterior needs '
                           'redundant data to weigh by; use policy = "instar" (one a-priori Monte Carlo iteration)')

@@ -110,3 +110,20 @@ def test_a_miniature_study_runs_resumes_and_reports(tmp_path):
                                   text=True, check=True).stdout)
     assert s["units_done"] == 1 and set(s["policies"]) == {"instar", "smc"}
     assert (tmp_path / "study" / "report" / "index.html").exists()
+
+
+def test_every_pipeline_loads_and_the_noise_study_reuses_the_noisy_flights(tmp_path):
+    """Every shipped config parses; msl_calibration_noise.toml flies exactly the noisy flights of
+    msl_calibration.toml (same seeds and settings) and its reconstructions carry the noise term."""
+    from instar_dask.config import load_config
+    from instar_dask.engine.calibration import sub_config, synth_settings
+
+    configs = {p.stem: load_config(p) for p in sorted((ROOT / "pipelines").glob("*.toml"))}
+    main, fix = configs["msl_calibration"].config, configs["msl_calibration_noise"]
+    assert fix.config.calibration.first_seed == main.calibration.first_seed and fix.config.seed == main.seed
+    for i in (0, 57):
+        seed = main.calibration.first_seed + i
+        assert synth_settings(fix.config, seed, "noisy", 150.0) == synth_settings(main, seed, "noisy", 150.0)
+    sub = sub_config(fix, 3, "noisy", "smc", tmp_path / "f.zarr", tmp_path / "run").config
+    assert sub.downselect.landing_noise == "imu" and sub.downselect.policy == "smc" and sub.seed == main.seed + 3
+    assert main.downselect.landing_noise == "none"

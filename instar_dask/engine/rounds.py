@@ -18,6 +18,7 @@ import numpy as np
 
 from instar_dask.problems.constraints import LandingSite
 from instar_dask.problems.problem import context
+from instar_dask.problems.sampling import landing_noise_normals
 
 # fault injection for the reliability tests: "<iteration>:<block>:<marker file>[:<phase>]" makes
 # the worker running that block die (os._exit) once, at <phase>: "start" (default), "computed"
@@ -71,7 +72,10 @@ def compute_block(spec: BlockSpec, cases: np.ndarray, *, full: bool = True, prof
     sim = context(spec.recipe)
     d = spec.draw.draw(spec.seed, spec.iteration, cases)
     out = sim.simulate(d.params, profiles=profiles, full=full, kernel=kernel)
-    score = spec.constraint.score(out.landing, d.accept_u)
+    noise_z = None
+    if spec.constraint.has_noise:
+        noise_z = landing_noise_normals(spec.seed, spec.iteration, cases)
+    score = spec.constraint.score(out.landing, d.accept_u, noise_z)
     return d, out, score
 
 

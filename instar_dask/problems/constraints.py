@@ -19,8 +19,8 @@ import numpy as np
 class Score:
     valid: np.ndarray  # (n,) bool
     likelihood: np.ndarray  # (n,) in [0, 1]
-    distance_m: np.ndarray  # (n,)
-    residual: np.ndarray  # (n, 3) computed - reference, in the site frame [m]
+    distance_m: np.ndarray  # (n,) the scored distance (of the point plus its noise draw, if any) [m]
+    residual: np.ndarray  # (n, 3) computed - reference, in the site frame [m] (no noise draw)
 
 
 @dataclass(frozen=True)
@@ -31,6 +31,8 @@ class LandingSite:
     with probability exp(-d^2 / (2 sigma^2)), sigma = R / 3, using the case's own uniform.
     ``frame`` says how residuals read in the measurement space: "areocentric" (MCMF points:
     East-longitude, latitude and radius differences) or "cartesian" (the axes as they are).
+    ``noise_cov_m2`` (3, 3), in the site frame: the noise term (problems.imu_noise) — a case is
+    scored at its landing point plus L z, L Lᵀ = the covariance, z (n, 3) its own normals.
     """
 
     site_mcmf_m: np.ndarray  # (3,) the measured point in its frame [m]
@@ -39,6 +41,21 @@ class LandingSite:
     mode: str = "uniform"
     name: str = "landing_site"
     frame: str = "areocentric"
+    noise_cov_m2: np.ndarray | None = None
+
+    @property
+    def has_noise(self) -> bool:
+        return self.noise_cov_m2 is not None
+
+    @property
+    def noise_chol(self) -> np.ndarray:
+        """L (3, 3), lower, L Lᵀ = noise_cov_m2 (a zero row/column where a variance is 0)."""
+        c = np.asarray(self.noise_cov_m2, dtype=float)
+        d = np.sqrt(np.clip(np.diag(c), 0.0, None))
+        keep = d > 0
+        out = np.zeros((3, 3))
+        out[np.ix_(keep, keep)] = np.linalg.cholesky(c[np.ix_(keep, keep)])
+        return out
 
     @property
     def axes(self) -> tuple[str, str, str]:
@@ -55,9 +72,17 @@ class LandingSite:
         return np.stack([p[:, 0] - self.site_mcmf_m[0], p[:, 1] - self.site_mcmf_m[1],
                          p[:, 2] - self.site_mcmf_m[2]], axis=1)
 
-    def score(self, points: np.ndarray, accept_u: np.ndarray) -> Score:
+    def score(self, points: np.ndarray, accept_u: np.ndarray, noise_z: np.ndarray | None = None) -> Score:
+        """Score landing points (n, 3); with a noise term, each at its point plus L z (z: the
+        cases' normals (n, 3); None scores the points as they are, e.g. the nominal)."""
         res = self.residuals(points)
-        d = np.sqrt(res[:, 0] * res[:, 0] + res[:, 1] * res[:, 1] + res[:, 2] * res[:, 2])
+        e = res
+        if self.has_noise and noise_z is not None:
+            L, z = self.noise_chol, np.asarray(noise_z, dtype=float)
+            # elementwise, no BLAS: a case's number must not depend on its block
+            e = np.stack([res[:, i] + L[i, 0] * z[:, 0] + L[i, 1] * z[:, 1] + L[i, 2] * z[:, 2]
+                          for i in range(3)], axis=1)
+        d = np.sqrt(e[:, 0] * e[:, 0] + e[:, 1] * e[:, 1] + e[:, 2] * e[:, 2])
         finite = np.isfinite(d)
         if self.mode == "uniform":
             lik = (d <= self.radius_m).astype(float)
@@ -81,13 +106,18 @@ class LandingSite:
         return np.stack([dlon * r0 * math.cos(lat0), (lat - lat0) * r0, r - r0], axis=1)
 
     def to_dict(self) -> dict:
-        return {"name": self.name, "mode": self.mode, "radius_m": self.radius_m, "time_s": self.time_s,
-                "site": [float(x) for x in self.site_mcmf_m], "frame": self.frame, "axes": list(self.axes)}
+        out = {"name": self.name, "mode": self.mode, "radius_m": self.radius_m, "time_s": self.time_s,
+               "site": [float(x) for x in self.site_mcmf_m], "frame": self.frame, "axes": list(self.axes)}
+        if self.has_noise:
+            out["noise_cov_m2"] = np.asarray(self.noise_cov_m2, dtype=float).tolist()
+        return out
 
     @classmethod
     def from_dict(cls, d: dict) -> LandingSite:
+        noise = d.get("noise_cov_m2")
         return cls(np.asarray(d["site"], dtype=float), float(d["time_s"]), float(d["radius_m"]), d["mode"],
-                   d.get("name", "landing_site"), d.get("frame", "areocentric"))
+                   d.get("name", "landing_site"), d.get("frame", "areocentric"),
+                   None if noise is None else np.asarray(noise, dtype=float))
 
 
 @dataclass(frozen=True)
@@ -101,6 +131,7 @@ class NoConstraint:
     radius_m: float = math.nan
     time_s: float = math.nan
     frame: str = "cartesian"
+    has_noise = False
 
     @property
     def axes(self) -> tuple[str, str, str]:
@@ -110,7 +141,7 @@ class NoConstraint:
     def site_mcmf_m(self) -> np.ndarray:
         return np.full(3, np.nan)
 
-    def score(self, points: np.ndarray, accept_u: np.ndarray) -> Score:
+    def score(self, points: np.ndarray, accept_u: np.ndarray, noise_z=None) -> Score:
         n = np.asarray(points).shape[0]
         nan = np.full(n, np.nan)
         return Score(np.ones(n, dtype=bool), np.ones(n), nan, np.full((n, 3), np.nan))

@@ -12,6 +12,7 @@ a ConfigError naming the field) before a cluster starts.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -143,7 +144,7 @@ class MslSimulator(Simulator):
 
         self.recipe = r = recipe
         tree = load_flight(r.flight_path)
-        rec = imu_record(tree)
+        self.record = rec = imu_record(tree)
         self.prep = prepare_imu(rec, StepSchedule(r.coarse_factor, r.coast_window), start_time=r.start_time,
                                 end_time=r.end_time, coefficients=r.coefficients)
         self.steps = output_steps(rec.time[: self.prep.last_step + 1], r.output_cadence_s,
@@ -266,8 +267,10 @@ class MslStrapdown(Problem):
     events: dict = field(default_factory=dict)
 
     @classmethod
-    def from_config(cls, lc, *, flight_path: Path | None = None, aerodb_path: Path | None = None) -> MslStrapdown:
-        """Load the flight and the aerodatabase and check the config against them."""
+    def from_config(cls, lc, *, flight_path: Path | None = None, aerodb_path: Path | None = None,
+                    landing_noise: bool = True) -> MslStrapdown:
+        """Load the flight and the aerodatabase and check the config against them
+        (``landing_noise=False``: without the landing noise term's Monte Carlo)."""
         from instar_dask.core.frames import areocentric_to_cartesian
         from instar_dask.inputs.flight import event_times
         from instar_dask.inputs.msl import load_msl
@@ -310,9 +313,12 @@ class MslStrapdown(Problem):
             mach_tolerance=atm.mach_tolerance, max_iterations=atm.max_iterations, coefficients=_coefficients(nav),
             count_from_s=count_from, atmosphere_fail=atm.out_of_table == "fail",
             extra_names=tuple(e.name for e in extras), atm_base=atm_base, layout=layout, cp_tables=d.cp)
-        return cls(layout=layout, prior=Prior(gauss, extras),
-                   constraint=NoConstraint() if cfg.downselect.constraint == "none"
-                   else LandingSite(site, t_land, radius, cfg.downselect.mode),
+        constraint = NoConstraint() if cfg.downselect.constraint == "none" else \
+            LandingSite(site, t_land, radius, cfg.downselect.mode)
+        if cfg.downselect.landing_noise == "imu" and landing_noise and constraint.name == "landing_site":
+            constraint = dataclasses.replace(constraint, noise_cov_m2=_imu_noise_cov(
+                recipe, np.asarray(gauss.mean, float), cfg.downselect.landing_noise_samples, cfg.seed))
+        return cls(layout=layout, prior=Prior(gauss, extras), constraint=constraint,
                    inputs={"flight": flight_path, "aerodb": aerodb_path}, digests=digests, settings=recipe,
                    tree=tree, readout_noise=noise, events=events)
 
@@ -327,7 +333,8 @@ class MslStrapdown(Problem):
         from instar_dask.inputs.standin import write_standin_flight
 
         with tempfile.TemporaryDirectory(prefix="instar-standin-") as tmp:
-            problem = cls.from_config(lc, flight_path=flight_path or write_standin_flight(Path(tmp) / "standin.zarr"))
+            problem = cls.from_config(lc, flight_path=flight_path or write_standin_flight(Path(tmp) / "standin.zarr"),
+                                      landing_noise=False)
             sim = problem.recipe().build()
             g = problem.prior.gaussian
             x = np.concatenate([np.asarray(g.mean, float), [e.law().median() for e in problem.prior.extras]])[None, :]
@@ -364,6 +371,31 @@ class MslStrapdown(Problem):
             return None
         return truth_comparison(self.tree["truth"], summary_time, summary_altitude, noise_mps2=self.readout_noise,
                                 window=self.settings.atmosphere_window)
+
+
+_NOISE_COV: dict = {}  # (flight digest, arc, integrator, nominal, samples, seed) -> Sigma (a process's memo)
+
+
+def _imu_noise_cov(recipe: MslRecipe, mean: np.ndarray, samples: int, seed: int) -> np.ndarray:
+    """Σ_ε (3, 3) [m²] of the landing noise term: the nominal ``mean`` reconstructed from the
+    flight plus ``samples`` realisations of MSL's IMU noise law (problems.imu_noise)."""
+    import logging
+    import time
+
+    from instar_dask.problems.imu_noise import ImuNoiseLaw, landing_scatter, noise_covariance
+
+    key = (recipe.flight_digest, recipe.start_time, recipe.end_time, recipe.coarse_factor, recipe.coast_window,
+           recipe.coefficients, mean.tobytes(), samples, seed)
+    if key not in _NOISE_COV:
+        t0 = time.perf_counter()
+        sim = recipe.build()
+        law = ImuNoiseLaw.msl(float(sim.record.dt))
+        cov = noise_covariance(landing_scatter(sim, mean, law, samples, seed))
+        _NOISE_COV[key] = cov
+        logging.getLogger("instar_dask").info(
+            "landing noise term: %d IMU-noise realisations of the nominal land with an rms scatter of %.1f m "
+            "(%.1f s)", samples, math.sqrt(np.trace(cov)), time.perf_counter() - t0)
+    return _NOISE_COV[key].copy()
 
 
 def _inputs(lc, flight_path, aerodb_path):

@@ -161,6 +161,17 @@ def cp_table_seed(seed: int, iteration: int, case: int) -> int:
     return int(ss.generate_state(1, dtype=np.uint64)[0])
 
 
+def landing_noise_normals(seed: int, iteration: int, cases) -> np.ndarray:
+    """The standard normals (n, 3) of the cases' landing-noise draws (the constraint's noise
+    term, problems.imu_noise): each case's own stream (spawn key 3), so switching the term on
+    changes no other number of the case."""
+    cases = np.asarray(cases, dtype=np.int64).ravel()
+    out = np.empty((cases.size, 3))
+    for k, c in enumerate(cases):
+        out[k] = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(iteration, int(c), 3))).standard_normal(3)
+    return out
+
+
 def fads_noise_rng(seed: int, iteration: int, case: int) -> np.random.Generator:
     """The stream of one case's MEADS pressure-noise draw in the FADS Monte Carlo (its own
     spawn key, so switching the draw on changes no other number of the case)."""

@@ -1,0 +1,170 @@
+"""The landing constraint's IMU-noise term ([downselect] landing_noise = "imu"; problems.imu_noise):
+the noise law against the synthetic IMU's own sensor model, the scoring against the
+non-central χ² law of a noisy point in a sphere, the Monte Carlo's covariance against the
+synthetic flight's actual noise draw, and a run with the term (per-case draws, replay)."""
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from instar_dask.problems.constraints import LandingSite
+from instar_dask.problems.imu_noise import ImuNoiseLaw, landing_scatter, noise_covariance
+from instar_dask.problems.sampling import landing_noise_normals
+from tests.conftest import run_cli, write_smoke_config
+
+DT = 0.005
+
+
+def test_the_noise_law_reproduces_the_synthetic_sensor():
+    """Noise of synth.sensors.integrating_sensor (its own code: readout, random walk and
+    carry-over quantisation of a moving signal) against ImuNoiseLaw.sample: the per-sample
+    spread and the spread of the accumulated error after 60 s, over 400 realisations of each,
+    agree within their sampling error (F test at 0.1 %)."""
+    from instar_dask.synth.sensors import integrating_sensor
+
+    law = ImuNoiseLaw.msl(DT)
+    n, reps = 12_000, 400
+    t = np.arange(n) * DT
+    rate = np.stack([9.0 + 3.0 * np.sin(0.7 * t), -2.0 + 0.5 * t / 60.0, 1.0 + np.cos(0.3 * t)], axis=1)
+    rng = np.random.default_rng(3)
+    ours = np.random.default_rng(4)
+    sensor_end, law_end, sensor_step, law_step = [], [], [], []
+    for _ in range(reps):
+        e = integrating_sensor(rate, DT, rng, readout_sigma=law.accel_readout_m_s,
+                               random_walk_sigma=law.accel_random_walk_m_s_sqrt_s,
+                               quantum=law.accel_quantum_m_s) - rate
+        a, _ = law.sample(ours, n, DT)
+        sensor_end.append(e.sum(axis=0) * DT)
+        law_end.append(a.sum(axis=0) * DT)
+        sensor_step.append(e[n // 2])
+        law_step.append(a[n // 2])
+    for x, y in ((sensor_end, law_end), (sensor_step, law_step)):
+        vx, vy = np.var(np.ravel(x), ddof=1), np.var(np.ravel(y), ddof=1)
+        dof = 3 * reps - 1
+        p = 2 * min(stats.f.cdf(vx / vy, dof, dof), stats.f.sf(vx / vy, dof, dof))
+        assert p > 1e-3, (vx, vy, p)
+    # the velocity random walk dominates the accumulated error after 60 s: sigma_w sqrt(T)
+    assert math.sqrt(np.var(np.ravel(law_end))) == pytest.approx(law.accel_random_walk_m_s_sqrt_s * math.sqrt(60.0),
+                                                                 rel=0.1)
+
+
+def test_a_noisy_point_is_scored_by_the_noncentral_chi2_law():
+    """Isotropic Σ = σ² I: P(|x + σ z| ≤ R) for a point at distance d is the non-central χ²
+    CDF at R²/σ² (3 degrees of freedom, non-centrality d²/σ²); 200,000 draws within 4σ."""
+    R, sigma, n = 150.0, 60.0, 200_000
+    site = LandingSite(np.zeros(3), 0.0, R, noise_cov_m2=sigma ** 2 * np.eye(3), frame="cartesian")
+    z = np.random.default_rng(11).standard_normal((n, 3))
+    for d in (0.0, 120.0, 180.0, 300.0):
+        points = np.tile([d / math.sqrt(3.0)] * 3, (n, 1))
+        got = site.score(points, np.zeros(n), z).valid.mean()
+        want = stats.ncx2.cdf(R ** 2 / sigma ** 2, 3, d ** 2 / sigma ** 2)
+        assert abs(got - want) < 4 * math.sqrt(want * (1 - want) / n) + 1e-12, (d, got, want)
+    plain = site.score(np.tile([170.0, 0, 0], (4, 1)), np.zeros(4))  # no draws: scored as it is
+    assert not plain.valid.any() and np.allclose(plain.distance_m, 170.0)
+
+
+def test_noise_draws_belong_to_their_case():
+    """A case's draw depends on (seed, iteration, case) only: any subset, any order."""
+    a = landing_noise_normals(7, 2, np.arange(10))
+    b = landing_noise_normals(7, 2, np.array([9, 3, 4]))
+    assert np.array_equal(b, a[[9, 3, 4]])
+    assert not np.array_equal(landing_noise_normals(7, 3, [3]), a[[3]])
+
+
+def _problem(flight_path, tmp_path, samples=16):
+    from instar_dask.config import load_config
+    from instar_dask.engine.plan import Plan
+
+    cfg, _ = write_smoke_config(tmp_path, flight_path, extra="")
+    text = cfg.read_text().replace("[downselect]\n", f'[downselect]\nlanding_noise = "imu"\n'
+                                                     f"landing_noise_samples = {samples}\n")
+    cfg.write_text(text)
+    return Plan.from_config(load_config(cfg)).problem
+
+
+def test_the_monte_carlo_sizes_the_flights_own_noise_draw(flight_paths, tmp_path):
+    """Seed 1 flown with IMU noise only and with perfect sensors (one truth): the truth's
+    initial state reconstructed from each lands apart by the flight's own noise draw (58 m).
+    Under the Monte Carlo's Σ (32 realisations) that draw is a plausible one: its squared
+    Mahalanobis distance is below the χ²₃ 99.9 % point; the rms scatter is tens of metres."""
+    from instar_dask.inputs.flight import imu_record, load_flight
+    from instar_dask.problems.strapdown import reconstruct_block
+
+    problem = _problem(flight_paths["seed1_noise_only"], tmp_path, samples=32)
+    cov = problem.constraint.noise_cov_m2
+    assert cov.shape == (3, 3) and np.allclose(cov, cov.T)
+    rms = math.sqrt(np.trace(cov))
+    assert 10.0 < rms < 300.0, rms
+    sim = problem.recipe().build()
+    ends = []
+    for name in ("seed1_noise_only", "seed1_perfect"):
+        tree = load_flight(flight_paths[name])
+        x0 = tree["truth"]["initial_state"].values[None, :]
+        ends.append(reconstruct_block(imu_record(tree), x0, np.zeros((1, 15))).final_state[:, :3])
+    draw = (sim.landing_mcmf(ends[0]) - sim.landing_mcmf(ends[1]))[0]
+    m2 = float(draw @ np.linalg.solve(cov, draw))
+    print("draw", np.linalg.norm(draw), "rms", rms, "m2", m2)
+    assert m2 < stats.chi2.ppf(0.999, 3), (np.linalg.norm(draw), rms, m2)
+
+
+def test_the_scatter_is_reproducible(flight_paths, tmp_path):
+    problem = _problem(flight_paths["seed1_noise_only"], tmp_path, samples=8)
+    sim = problem.recipe().build()
+    law = ImuNoiseLaw.msl(DT)
+    x = problem.prior.gaussian.mean
+    a = landing_scatter(sim, x, law, 4, 5)
+    assert np.array_equal(a, landing_scatter(sim, x, law, 4, 5))
+    assert np.array_equal(noise_covariance(a), np.cov(a.T))
+
+
+def test_a_run_with_the_noise_term_records_it_and_replays_a_case(synth_flight_path, tmp_path):
+    """The smoke pipeline with the term: its Σ is in the store's problem description, every
+    case is scored at its own draw (the stored distance differs from the plain residual's
+    norm) and a case replays alone bit for bit."""
+    import json
+
+    from instar_dask.engine.replay import rerun_case
+    from instar_dask.store import open_run
+
+    cfg, out = write_smoke_config(tmp_path, synth_flight_path)
+    cfg.write_text(cfg.read_text().replace("[downselect]\n", '[downselect]\nlanding_noise = "imu"\n'
+                                                             "landing_noise_samples = 8\n"))
+    res = run_cli(cfg, "--workers", "1")
+    assert res.returncode == 0, res.stderr
+    assert "landing noise term: 8 IMU-noise realisations" in res.stderr
+    run = open_run(out)
+    problem = json.loads(run.attrs["problem"]) if isinstance(run.attrs["problem"], str) else run.attrs["problem"]
+    cov = np.asarray(problem["constraint"]["noise_cov_m2"])
+    assert cov.shape == (3, 3) and np.all(np.diag(cov) > 0)
+    c = run["iteration_000/cases"]
+    plain = np.linalg.norm(c["landing_residual"].values, axis=1)
+    assert not np.allclose(c["distance"].values, plain)
+    assert np.isfinite(c["distance"].values).all()
+    assert rerun_case(out, 0, 5)["identical"]
+
+
+def test_the_term_needs_a_landing_site(tmp_path, synth_flight_path):
+    from instar_dask.config import load_config
+    from instar_dask.errors import ConfigError
+
+    cfg, _ = write_smoke_config(tmp_path, synth_flight_path)
+    cfg.write_text(cfg.read_text().replace("[downselect]\n", '[downselect]\nlanding_noise = "imu"\n'
+                                                             'constraint = "none"\n'))
+    with pytest.raises(ConfigError, match="landing_noise"):
+        load_config(cfg)
+    cfg.write_text(cfg.read_text().replace('landing_noise = "imu"', 'landing_noise = "gps"')
+                   .replace('constraint = "none"\n', ""))
+    with pytest.raises(ConfigError, match="landing_noise"):
+        load_config(cfg)
+
+
+def test_dataclass_round_trip():
+    site = LandingSite(np.ones(3), 1.0, 150.0, noise_cov_m2=np.diag([4.0, 9.0, 0.0]))
+    back = LandingSite.from_dict(site.to_dict())
+    assert np.array_equal(back.noise_cov_m2, site.noise_cov_m2)
+    assert np.allclose(back.noise_chol @ back.noise_chol.T, site.noise_cov_m2)
+    plain = dataclasses.replace(site, noise_cov_m2=None)
+    assert "noise_cov_m2" not in plain.to_dict() and not plain.has_noise
