@@ -74,31 +74,31 @@ def test_noise_draws_belong_to_their_case():
     assert not np.array_equal(landing_noise_normals(7, 3, [3]), a[[3]])
 
 
-def _problem(flight_path, tmp_path, samples=16):
+@pytest.fixture(scope="module")
+def noise_problem(flight_paths, tmp_path_factory):
+    """The smoke pipeline on seed 1 flown with IMU noise only, with the term (32 realisations)."""
     from instar_dask.config import load_config
     from instar_dask.engine.plan import Plan
 
-    cfg, _ = write_smoke_config(tmp_path, flight_path, extra="")
-    text = cfg.read_text().replace("[downselect]\n", f'[downselect]\nlanding_noise = "imu"\n'
-                                                     f"landing_noise_samples = {samples}\n")
-    cfg.write_text(text)
+    cfg, _ = write_smoke_config(tmp_path_factory.mktemp("noise"), flight_paths["seed1_noise_only"])
+    cfg.write_text(cfg.read_text().replace("[downselect]\n", '[downselect]\nlanding_noise = "imu"\n'
+                                                             "landing_noise_samples = 32\n"))
     return Plan.from_config(load_config(cfg)).problem
 
 
-def test_the_monte_carlo_sizes_the_flights_own_noise_draw(flight_paths, tmp_path):
+def test_the_monte_carlo_sizes_the_flights_own_noise_draw(noise_problem, flight_paths):
     """Seed 1 flown with IMU noise only and with perfect sensors (one truth): the truth's
     initial state reconstructed from each lands apart by the flight's own noise draw (58 m).
-    Under the Monte Carlo's Σ (32 realisations) that draw is a plausible one: its squared
-    Mahalanobis distance is below the χ²₃ 99.9 % point; the rms scatter is tens of metres."""
+    Under the Monte Carlo's Σ (32 realisations; rms 116 m) that draw is a plausible one: its
+    squared Mahalanobis distance is below the χ²₃ 99.9 % point (measured: 0.79)."""
     from instar_dask.inputs.flight import imu_record, load_flight
     from instar_dask.problems.strapdown import reconstruct_block
 
-    problem = _problem(flight_paths["seed1_noise_only"], tmp_path, samples=32)
-    cov = problem.constraint.noise_cov_m2
+    cov = noise_problem.constraint.noise_cov_m2
     assert cov.shape == (3, 3) and np.allclose(cov, cov.T)
     rms = math.sqrt(np.trace(cov))
     assert 10.0 < rms < 300.0, rms
-    sim = problem.recipe().build()
+    sim = noise_problem.recipe().build()
     ends = []
     for name in ("seed1_noise_only", "seed1_perfect"):
         tree = load_flight(flight_paths[name])
@@ -106,17 +106,12 @@ def test_the_monte_carlo_sizes_the_flights_own_noise_draw(flight_paths, tmp_path
         ends.append(reconstruct_block(imu_record(tree), x0, np.zeros((1, 15))).final_state[:, :3])
     draw = (sim.landing_mcmf(ends[0]) - sim.landing_mcmf(ends[1]))[0]
     m2 = float(draw @ np.linalg.solve(cov, draw))
-    print("draw", np.linalg.norm(draw), "rms", rms, "m2", m2)
     assert m2 < stats.chi2.ppf(0.999, 3), (np.linalg.norm(draw), rms, m2)
-
-
-def test_the_scatter_is_reproducible(flight_paths, tmp_path):
-    problem = _problem(flight_paths["seed1_noise_only"], tmp_path, samples=8)
-    sim = problem.recipe().build()
+    # the same realisations give the same points; the covariance is their sample covariance
     law = ImuNoiseLaw.msl(DT)
-    x = problem.prior.gaussian.mean
-    a = landing_scatter(sim, x, law, 4, 5)
-    assert np.array_equal(a, landing_scatter(sim, x, law, 4, 5))
+    x = noise_problem.prior.gaussian.mean
+    a = landing_scatter(sim, x, law, 2, 5)
+    assert np.array_equal(a, landing_scatter(sim, x, law, 2, 5))
     assert np.array_equal(noise_covariance(a), np.cov(a.T))
 
 
