@@ -72,15 +72,59 @@ def _bands(summary, var: str, scale: float = 1.0) -> dict | None:
 
 
 def _figure(width_in: float, height_in: float):
+    """A private Figure on the Agg canvas, laid out by :func:`_fixed_layout` when saved."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(width_in, height_in), dpi=DPI, layout="constrained")
+    fig = Figure(figsize=(width_in, height_in), dpi=DPI)
     FigureCanvasAgg(fig)
     return fig
 
 
+#: Fixed margins [in] of every figure (a layout engine measures every text of a figure again
+#: before it is drawn: ~40 % of the report's drawing time): left (tick labels and y label),
+#: right, bottom (tick labels and x label), top (axes titles), the figure title's band, and the
+#: gaps between panels that carry their own labels or share them (a figure legend's band is
+#: measured).
+MARGINS_IN = {"left": 0.95, "right": 0.3, "bottom": 0.6, "top": 0.35, "suptitle": 0.4,
+              "wgap": 1.0, "wgap_shared": 0.25, "hgap": 0.75, "hgap_shared": 0.35}
+
+
+def _fixed_layout(fig) -> None:
+    """Place the figure's grid of panels with the fixed margins of :data:`MARGINS_IN`."""
+    axes = [ax for ax in fig.axes if ax.get_subplotspec() is not None]
+    if not axes:
+        return
+    nrows, ncols = axes[0].get_subplotspec().get_gridspec().get_geometry()
+    m = MARGINS_IN
+    w, h = fig.get_size_inches()
+    top = m["top"] + (m["suptitle"] if fig._suptitle is not None else 0.0)
+    legend_in = 0.0
+    for leg in fig.legends:  # measured: a legend's rows depend on its entries
+        leg.set_loc("lower center")
+        leg.set_bbox_to_anchor((0.5, 0.04 / h), transform=fig.transFigure)
+        legend_in = max(legend_in, leg.get_window_extent(fig.canvas.get_renderer()).height / fig.dpi + 0.08)
+    bottom = m["bottom"] + legend_in
+
+    def shared(kind):
+        if len(axes) < 2:
+            return False
+        group = axes[0].get_shared_x_axes() if kind == "x" else axes[0].get_shared_y_axes()
+        return all(group.joined(axes[0], ax) for ax in axes[1:])
+
+    wgap = m["wgap_shared"] if shared("y") else m["wgap"]
+    hgap = m["hgap_shared"] if shared("x") else m["hgap"]
+    axw = (w - m["left"] - m["right"] - (ncols - 1) * wgap) / ncols
+    axh = (h - top - bottom - (nrows - 1) * hgap) / nrows
+    fig.subplots_adjust(left=m["left"] / w, right=1.0 - m["right"] / w, bottom=bottom / h, top=1.0 - top / h,
+                        wspace=wgap / axw if ncols > 1 else 0.0, hspace=hgap / axh if nrows > 1 else 0.0)
+    if fig._suptitle is not None:
+        fig._suptitle.set_y(1.0 - 0.12 / h)
+        fig._suptitle.set_va("top")
+
+
 def _save(fig, out_dir: Path, name: str, title: str, caption: str) -> _Figure:
+    _fixed_layout(fig)
     w, h = fig.get_size_inches()
     fig.savefig(out_dir / name, dpi=DPI, format="png", metadata={"Software": None},
                 pil_kwargs={"compress_level": PNG_COMPRESS_LEVEL})
