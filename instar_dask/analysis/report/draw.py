@@ -87,7 +87,7 @@ def _figure(width_in: float, height_in: float):
 #: gaps between panels that carry their own labels or share them (a figure legend's band is
 #: measured).
 MARGINS_IN = {"left": 0.95, "right": 0.3, "bottom": 0.6, "top": 0.35, "suptitle": 0.4,
-              "wgap": 1.0, "wgap_shared": 0.25, "hgap": 0.75, "hgap_shared": 0.35}
+              "wgap": 1.0, "wgap_shared": 0.35, "hgap": 0.75, "hgap_shared": 0.35}
 
 
 def _fixed_layout(fig) -> None:
