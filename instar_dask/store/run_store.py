@@ -514,6 +514,7 @@ class RunStore:
         digest). ``only``: restrict the digest check to files under these groups."""
         cube = self.cube
         out = []
+        exact, under = set(only), tuple(g + "/" for g in only)
         for rel, (size, digest) in sorted(self.records().items()):
             p = cube / rel
             try:
@@ -524,7 +525,7 @@ class RunStore:
             if st.st_size != size:
                 out.append(Damage(rel, "size", [size, digest], [st.st_size, None]))
                 continue
-            if full and (not only or any(rel.startswith(g + "/") or rel == g for g in only)):
+            if full and (not only or rel in exact or rel.startswith(under)):
                 d = file_digest(p)
                 if d != digest:
                     out.append(Damage(rel, "digest", [size, digest], [size, d]))
