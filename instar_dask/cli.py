@@ -450,10 +450,22 @@ def _inspect(path) -> dict:
     return run_summary(path)
 
 
+def _constraint_line(c: dict | None) -> list[str]:
+    """'constraint: ...' (with the IMU-noise term's rms scatter when the run has one)."""
+    if not c or c.get("name") in (None, "none"):
+        return []
+    law = "uniform in the sphere" if c.get("mode") == "uniform" else "Gaussian, 3 sigma ="
+    line = f"constraint: {c['name'].replace('_', ' ')}, {law} R = {c['radius_m']:g} m"
+    if c.get("noise_cov_m2") is not None:
+        cov = c["noise_cov_m2"]
+        line += f"; IMU-noise term: rms {sum(cov[i][i] for i in range(3)) ** 0.5:.1f} m"
+    return ["", line]
+
+
 def _format_inspect(d: dict) -> str:
     smc = d.get("policy") == "smc"
     head = f"{'iteration':>9} {'cases':>8} {'valid':>7} {'valid %':>8} {'mean distance (m)':>18} {'wall (s)':>9}"
-    lines = ["", "Generations (smc: tolerance or tempering exponent, effective sample size)" if smc
+    lines = _constraint_line(d.get("constraint")) + ["", "Generations (smc: tolerance or tempering exponent, effective sample size)" if smc
              else "Convergence (Table 4.5 form)", head + (f" {'epsilon (m)':>12} {'beta':>7} {'ESS':>8}" if smc else "")]
     for r in d["iterations"]:
         line = (f"{r['iteration']:>9d} {r['cases']:>8,d} {r['valid']:>7,d} {r['valid_pct']:>8.2f} "

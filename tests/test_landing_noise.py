@@ -139,6 +139,13 @@ def test_a_run_with_the_noise_term_records_it_and_replays_a_case(synth_flight_pa
     assert not np.allclose(c["distance"].values, plain)
     assert np.isfinite(c["distance"].values).all()
     assert rerun_case(out, 0, 5)["identical"]
+    from click.testing import CliRunner
+
+    from instar_dask.cli import main
+
+    shown = CliRunner().invoke(main, ["inspect", str(out)]).output
+    rms = math.sqrt(np.trace(cov))
+    assert f"constraint: landing site, uniform in the sphere R = 2500 m; IMU-noise term: rms {rms:.1f} m" in shown
 
 
 def test_the_term_needs_a_landing_site(tmp_path, synth_flight_path):

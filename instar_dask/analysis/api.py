@@ -155,6 +155,7 @@ def run_summary(path) -> dict:
         "estimate_from": ("posterior" if post is not None else "valid cases") if rows else None,
         "estimate": final_estimate(run, None if post is not None else rows[-1]["iteration"]) if rows else {},
         "truth": truth_of(run),
+        "constraint": problem(run).get("constraint"),
     }
     if post is not None:
         out["posterior"] = {"ess": float(post["ess"]), "converged": bool(post["converged"]),
