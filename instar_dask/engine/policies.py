@@ -284,14 +284,16 @@ class SmcRounds:
 
 
 def smc_config(plan):
-    """The engine.smc.SmcConfig of a plan: the constraint's mode and radius, the [smc] settings."""
+    """The engine.smc.SmcConfig of a plan: the constraint's mode and radius (and its noise
+    term's per-axis variance), the [smc] settings."""
     from instar_dask.engine.smc import SmcConfig
 
     s, con = plan.lc.config.smc, plan.problem.constraint
     return SmcConfig(mode=con.mode, radius_m=con.radius_m, target_ess=s.target_ess, quantile=s.quantile,
                      ess_fraction=s.ess_fraction, proposal=s.proposal, defensive=s.defensive, nu=s.nu,
                      inflation=s.inflation or None, first_cases=s.first_cases, cases=s.cases, max_cases=s.max_cases,
-                     max_generations=s.max_generations, max_total_cases=s.max_total_cases)
+                     max_generations=s.max_generations, max_total_cases=s.max_total_cases,
+                     model_noise_var_m2=float(np.trace(con.noise_cov_m2)) / 3.0 if con.has_noise else 0.0)
 
 
 def make_rounds(plan, store, rows):

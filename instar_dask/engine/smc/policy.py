@@ -150,6 +150,10 @@ class SmcConfig:
         ``max_cases``.
     max_cases : int
         Most cases in one generation.
+    model_noise_var_m2 : float
+        Per-axis variance [m²] of a noise term in the measurement model (the landing point's
+        IMU-noise term: tr Σ_ε / 3); the subspace proposal adds it to its pseudo-measurement
+        noise, so that it is as wide as the posterior of that model (0: none).
     max_generations, max_total_cases : int
         Budget; :class:`SmcBudgetError` when the next generation would exceed it.
     """
@@ -168,6 +172,7 @@ class SmcConfig:
     max_cases: int = 5000
     max_generations: int = 40
     max_total_cases: int = 40_000
+    model_noise_var_m2: float = 0.0
 
     def __post_init__(self):
         def bad(name, why):
@@ -187,6 +192,8 @@ class SmcConfig:
             bad("defensive", "must be in [0, 1)")
         if not (math.isfinite(self.nu) and self.nu > 0):
             bad("nu", "must be positive")
+        if not (math.isfinite(self.model_noise_var_m2) and self.model_noise_var_m2 >= 0):
+            bad("model_noise_var_m2", "must be a non-negative finite variance in m²")
         if self.inflation is not None and not (math.isfinite(self.inflation) and self.inflation > 0):
             bad("inflation", "must be positive (or None for the mode's default)")
         for name in ("first_cases", "cases", "max_cases", "max_generations", "max_total_cases"):
@@ -593,7 +600,7 @@ class SmcPolicy:
                                            "next generation draws from the prior again"]
         elif cfg.proposal == "subspace":
             k = res.shape[1]
-            noise_var = epsilon ** 2 / (k + 2) if uniform else cfg.sigma_m ** 2 / beta
+            noise_var = (epsilon ** 2 / (k + 2) if uniform else cfg.sigma_m ** 2 / beta) + cfg.model_noise_var_m2
             proposal, notes = fit_subspace(theta, res, weights, self.prior, cfg.defensive,
                                            noise_var, cfg.noise_inflation)
         elif cfg.proposal == "gaussian":
