@@ -170,3 +170,38 @@ def test_dataclass_round_trip():
     assert np.allclose(back.noise_chol @ back.noise_chol.T, site.noise_cov_m2)
     plain = dataclasses.replace(site, noise_cov_m2=None)
     assert "noise_cov_m2" not in plain.to_dict() and not plain.has_noise
+
+
+def test_smc_with_the_noise_term_recovers_the_exact_posterior_of_the_noisy_model():
+    """A 24-parameter linear toy, its landing point scored with a 100 m noise term (each case
+    at y + σ z, z from its own stream). Exact oracle: the sphere posterior of the toy augmented
+    by the noise (θ' = (θ, ε), H' = [H I]), marginalised to θ. smc with the proposal's noise
+    variance (model_noise_var_m2 = σ²) matches its landing-direction σ within 12 % and its mean
+    within 0.25 σ (measured over 6 seeds: σ ratios 0.94-1.03; without the proposal's term
+    0.85-0.94 at 3.8 times the cases)."""
+    from scipy import linalg
+
+    from instar_dask.engine.smc.policy import Generation, SmcConfig, SmcPolicy
+    from instar_dask.engine.smc.toy import LinearToy, landing_sigma_ratios
+
+    R, sig = 150.0, 100.0
+    toy = LinearToy.random(24, seed=3, landing_sigma_m=1500.0)
+    p = toy.dim
+    aug = LinearToy(np.concatenate([toy.mean, np.zeros(3)]), linalg.block_diag(toy.cov, sig ** 2 * np.eye(3)),
+                    np.hstack([toy.H, np.eye(3)]), toy.offset, toy.site)
+    m_ex, c_ex, _ = aug.sphere_posterior(R)
+    m_ex, c_ex = m_ex[:p], c_ex[:p, :p]
+    seed = 1
+    pol = SmcPolicy(toy.mean, toy.cov, SmcConfig(mode="uniform", radius_m=R, model_noise_var_m2=sig ** 2))
+    gen = pol.first_generation()
+    while isinstance(gen, Generation):
+        cases = np.arange(gen.n_cases)
+        theta = gen.sample(seed, cases)
+        res = toy.residual(theta)
+        gen = pol.update(theta, toy.distance(res + sig * landing_noise_normals(seed, gen.index, cases)), res)
+    m, c = pol.posterior().mean_cov()
+    ratios = landing_sigma_ratios(c, c_ex, toy.H)
+    assert np.all((ratios > 0.88) & (ratios < 1.12)), ratios
+    y_err = toy.H @ (m - m_ex)
+    y_cov = toy.H @ c_ex @ toy.H.T
+    assert float(y_err @ np.linalg.solve(y_cov, y_err)) < 0.25 ** 2 * 3, y_err
