@@ -127,3 +127,13 @@ def test_every_pipeline_loads_and_the_noise_study_reuses_the_noisy_flights(tmp_p
     sub = sub_config(fix, 3, "noisy", "smc", tmp_path / "f.zarr", tmp_path / "run").config
     assert sub.downselect.landing_noise == "imu" and sub.downselect.policy == "smc" and sub.seed == main.seed + 3
     assert main.downselect.landing_noise == "none"
+
+
+def test_the_summary_names_the_noise_term():
+    from instar_dask.analysis.calibration import _landing_noise, summary_text
+
+    assert _landing_noise('[downselect]\nlanding_noise = "imu"\n') == "imu"
+    assert _landing_noise("[downselect]\nmode = 'uniform'\n") == "none"
+    s = {"units_done": 0, "flights": 3, "policies": {}, "landing_noise": "imu"}
+    assert 'IMU-noise term ([downselect] landing_noise = "imu")' in summary_text(s)
+    assert "IMU-noise" not in summary_text(s | {"landing_noise": "none"})

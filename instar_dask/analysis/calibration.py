@@ -18,7 +18,8 @@ def study_summary(path) -> dict:
     """{"flights", "units_done", "policies": {policy: {condition: {...}}}} (JSON-ready)."""
     ds = open_study(path).load()
     names = [str(q) for q in ds["quantity"].values]
-    out = {"flights": int(ds.sizes["flight"]), "quantities": names, "levels": list(LEVELS), "policies": {}}
+    out = {"flights": int(ds.sizes["flight"]), "quantities": names, "levels": list(LEVELS), "policies": {},
+           "landing_noise": _landing_noise(ds.attrs.get("config_toml", ""))}
     status = ds["status"].values  # (flight, condition, policy)
     out["units_done"] = int((status >= 0).all(axis=(1, 2)).sum())  # flights recorded under every condition
     for p, policy in enumerate(ds["policy"].values):
@@ -45,6 +46,16 @@ def study_summary(path) -> dict:
     return out
 
 
+def _landing_noise(config_toml: str) -> str:
+    """The study's [downselect] landing_noise ("none" when its config does not set it)."""
+    import tomllib
+
+    try:
+        return str(tomllib.loads(config_toml).get("downselect", {}).get("landing_noise", "none"))
+    except tomllib.TOMLDecodeError:
+        return "unknown"
+
+
 def _flag(v, band) -> str:
     return "" if not np.isfinite(v) or band[0] <= v <= band[1] else " *"
 
@@ -53,6 +64,9 @@ def summary_text(s: dict) -> str:
     """The study summary as plain-text tables (``*``: outside its 95 % band or rejected at 1 %)."""
     lines = [f"Calibration study: {s['units_done']} of {s['flights']} flights recorded under every condition "
              "(* = outside the 95 % band under calibration, or rank histogram rejected at 1 % after Holm)"]
+    if s.get("landing_noise", "none") != "none":
+        lines.append(f"reconstructed with the landing point's IMU-noise term ([downselect] landing_noise = "
+                     f"\"{s['landing_noise']}\")")
     for policy, per in s["policies"].items():
         for cond, r in per.items():
             n = r["flights_ok"]
