@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 from scipy import stats
 
+from instar_dask.inputs.msl import ImuNoiseLaw
 from instar_dask.problems.constraints import LandingSite
-from instar_dask.problems.imu_noise import ImuNoiseLaw, landing_scatter, noise_covariance
+from instar_dask.problems.imu_noise import landing_scatter, noise_covariance
 from instar_dask.problems.sampling import landing_noise_normals
 from tests.conftest import run_cli, write_smoke_config
 

@@ -74,6 +74,49 @@ class ImuErrorModel:
     units: tuple[str, ...] = IMU_PARAM_UNITS
 
 
+#: The synthetic flight's genuine random walks [choice] (synthetic_flight.md, IMU noise model).
+VELOCITY_RANDOM_WALK_M_S_SQRT_H = 0.02
+ANGLE_RANDOM_WALK_DEG_SQRT_H = 0.005
+
+
+@dataclass(frozen=True)
+class ImuNoiseLaw:
+    """Additive noise of an integrating IMU on its accumulated increments, per axis: readout
+    N(0, σ_r) per sample, a random walk of σ_w √Δt per step and a quantisation carry-over
+    U(−q/2, q/2); each sample is the difference of two accumulated values over Δt. The
+    synthetic flight's model (synthetic_flight.md, IMU noise [choice]) of Table 2.3's noise and
+    quantisation. Velocities in m/s, angles in rad."""
+
+    accel_readout_m_s: float
+    gyro_readout_rad: float
+    accel_random_walk_m_s_sqrt_s: float
+    gyro_random_walk_rad_sqrt_s: float
+    accel_quantum_m_s: float
+    gyro_quantum_rad: float
+
+    @classmethod
+    def msl(cls, dt: float, *, velocity_random_walk_m_s_sqrt_h: float = VELOCITY_RANDOM_WALK_M_S_SQRT_H,
+            angle_random_walk_deg_sqrt_h: float = ANGLE_RANDOM_WALK_DEG_SQRT_H) -> ImuNoiseLaw:
+        """MSL's IMU at step ``dt`` [s] (Table 2.3: noise read as the per-sample spread of a
+        readout noise on the accumulated increments; quantum per sample) with these random walks."""
+        ie = load_msl().imu_errors
+        return cls(ie.accel_noise_sigma_m_s2 * dt / math.sqrt(2), ie.gyro_noise_sigma_rad_s * dt / math.sqrt(2),
+                   velocity_random_walk_m_s_sqrt_h / 60.0, angle_random_walk_deg_sqrt_h * DEG / 60.0,
+                   ie.accel_quantum_m_s, ie.gyro_quantum_rad)
+
+    def sample(self, rng: np.random.Generator, n: int, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """One realisation: the noise (n, 3) of the specific force [m/s²] and of the body rate
+        [rad/s] samples (the accelerometer's draws first, then the gyroscope's)."""
+        out = []
+        for readout, walk, quantum in ((self.accel_readout_m_s, self.accel_random_walk_m_s_sqrt_s,
+                                        self.accel_quantum_m_s),
+                                       (self.gyro_readout_rad, self.gyro_random_walk_rad_sqrt_s, self.gyro_quantum_rad)):
+            cum = rng.normal(0.0, readout, (n, 3)) + np.cumsum(rng.normal(0.0, walk * math.sqrt(dt), (n, 3)), axis=0)
+            cum += rng.uniform(-0.5 * quantum, 0.5 * quantum, (n, 3))
+            out.append(np.diff(cum, axis=0, prepend=np.zeros((1, 3))) / dt)
+        return out[0], out[1]
+
+
 @dataclass(frozen=True)
 class Site:
     """A point in areocentric MCMF coordinates."""

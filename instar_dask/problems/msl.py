@@ -382,7 +382,8 @@ def _imu_noise_cov(recipe: MslRecipe, mean: np.ndarray, samples: int, seed: int)
     import logging
     import time
 
-    from instar_dask.problems.imu_noise import ImuNoiseLaw, landing_scatter, noise_covariance
+    from instar_dask.inputs.msl import ImuNoiseLaw
+    from instar_dask.problems.imu_noise import landing_scatter, noise_covariance
 
     key = (recipe.flight_digest, recipe.start_time, recipe.end_time, recipe.coarse_factor, recipe.coast_window,
            recipe.coefficients, mean.tobytes(), samples, seed)

@@ -31,7 +31,8 @@ RUN_VARS: tuple[VarSpec, ...] = (
        "landing point computed - reference, in the site's frame (MCMF for MSL)"),
     _v(f"{ITER}/cases", "landing_residual_site", ("case", "site_axis"), "m",
        "landing residual on the measurement axes (East-longitude, latitude, radius differences for MSL)"),
-    _v(f"{ITER}/cases", "distance", ("case",), "m", "distance of the landing point from the reference site"),
+    _v(f"{ITER}/cases", "distance", ("case",), "m", "distance of the landing point from the reference site "
+       "(with [downselect] landing_noise: of the point plus the case's noise draw, as it was scored)"),
     _v(f"{ITER}/cases", "likelihood", ("case",), "1", "constraint likelihood (uniform sphere: 0/1)"),
     _v(f"{ITER}/cases", "final_state", ("case", "state10"), "mixed",
        "state at the landing time [r m, v m s-1, q] in M", problem="msl_strapdown", frame="M"),

@@ -24,7 +24,13 @@ from instar_dask.core.frames import areocentric_to_cartesian, cartesian_to_areoc
 from instar_dask.core.gravity import gravity_j2
 from instar_dask.core.lowlevel import njit
 from instar_dask.core.rotations import euler321_to_quat, quat_to_dcm
-from instar_dask.inputs.msl import MslData, load_msl
+from instar_dask.inputs.msl import (
+    ANGLE_RANDOM_WALK_DEG_SQRT_H,
+    VELOCITY_RANDOM_WALK_M_S_SQRT_H,
+    ImuNoiseLaw,
+    MslData,
+    load_msl,
+)
 from instar_dask.progress import Progress
 from instar_dask.synth import attitude as att
 from instar_dask.synth import dynamics as dyn
@@ -54,8 +60,8 @@ class SynthSettings:
     landing_site_error: bool = True
     p0_error: bool = True
     truth_step_s: float = 0.005 / 6  # fixed RK4 step of the truth: IMU step / 6 (even, for Simpson)
-    angle_random_walk_deg_sqrt_h: float = 0.005
-    velocity_random_walk_m_s_sqrt_h: float = 0.02
+    angle_random_walk_deg_sqrt_h: float = ANGLE_RANDOM_WALK_DEG_SQRT_H
+    velocity_random_walk_m_s_sqrt_h: float = VELOCITY_RANDOM_WALK_M_S_SQRT_H
     meads_noise_pa: float = 3.0
     transducer_sigma: tuple[float, float, float] = (5.0, 0.002, 1e-8)  # a [Pa], b [-], c [1/Pa]
     landing_error_sigma_m: float = 20.0  # per axis, MCMF
@@ -416,19 +422,20 @@ def _with_sensors(s: SynthSettings, msl: MslData, traj: _Trajectory):
     imu_err = np.zeros(15)
     if s.imu_errors:
         imu_err = msl.imu_errors.sigma * _rng(s.seed, "imu_errors").standard_normal(15)
-    ie = msl.imu_errors
+    law = ImuNoiseLaw.msl(IMU_DT, velocity_random_walk_m_s_sqrt_h=s.velocity_random_walk_m_s_sqrt_h,
+                          angle_random_walk_deg_sqrt_h=s.angle_random_walk_deg_sqrt_h)
     a_meas = corrupt(traj.f_avg, imu_err[0:3], imu_err[3:6], imu_err[12:15])
     w_meas = corrupt(traj.w_avg, imu_err[6:9], imu_err[9:12], imu_err[12:15])
     a_meas = integrating_sensor(
         a_meas, IMU_DT, _rng(s.seed, "accel_noise"),
-        readout_sigma=ie.accel_noise_sigma_m_s2 * IMU_DT / math.sqrt(2) if s.imu_readout_noise else 0.0,
-        random_walk_sigma=s.velocity_random_walk_m_s_sqrt_h / 60.0 if s.imu_random_walk else 0.0,
-        quantum=ie.accel_quantum_m_s if s.quantisation else 0.0)
+        readout_sigma=law.accel_readout_m_s if s.imu_readout_noise else 0.0,
+        random_walk_sigma=law.accel_random_walk_m_s_sqrt_s if s.imu_random_walk else 0.0,
+        quantum=law.accel_quantum_m_s if s.quantisation else 0.0)
     w_meas = integrating_sensor(
         w_meas, IMU_DT, _rng(s.seed, "gyro_noise"),
-        readout_sigma=ie.gyro_noise_sigma_rad_s * IMU_DT / math.sqrt(2) if s.imu_readout_noise else 0.0,
-        random_walk_sigma=s.angle_random_walk_deg_sqrt_h * DEG / 60.0 if s.imu_random_walk else 0.0,
-        quantum=ie.gyro_quantum_rad if s.quantisation else 0.0)
+        readout_sigma=law.gyro_readout_rad if s.imu_readout_noise else 0.0,
+        random_walk_sigma=law.gyro_random_walk_rad_sqrt_s if s.imu_random_walk else 0.0,
+        quantum=law.gyro_quantum_rad if s.quantisation else 0.0)
     truth["imu_errors"] = imu_err
     # --- MEADS ----------------------------------------------------------------------
     meads = _meads(s, msl, imu_t, truth)
