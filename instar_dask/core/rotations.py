@@ -33,6 +33,36 @@ def skew(v):
     return out
 
 
+@njit(inline="always")
+def matmul3(A, B):
+    """A B (3x3 by 3x3) in plain float64 arithmetic, each element summed over k = 0, 1, 2 in
+    order: numba's ``@`` calls BLAS, whose call costs ~0.5 us per 3x3 product and whose kernels
+    (and so the last bits) differ from one CPU to another."""
+    out = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = A[i, 0] * B[0, j] + A[i, 1] * B[1, j] + A[i, 2] * B[2, j]
+    return out
+
+
+@njit(inline="always")
+def matvec3(A, v):
+    """A v (3x3 by 3), as :func:`matmul3`."""
+    out = np.empty(3)
+    for i in range(3):
+        out[i] = A[i, 0] * v[0] + A[i, 1] * v[1] + A[i, 2] * v[2]
+    return out
+
+
+@njit(inline="always")
+def tmatvec3(A, v):
+    """A^T v (3x3 by 3), as :func:`matmul3`."""
+    out = np.empty(3)
+    for i in range(3):
+        out[i] = A[0, i] * v[0] + A[1, i] * v[1] + A[2, i] * v[2]
+    return out
+
+
 @njit
 def quat_to_dcm(q):
     """Attitude matrix A(q) (3x3) of a scalar-last quaternion (3.34); maps M -> vehicle."""

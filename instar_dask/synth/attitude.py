@@ -20,7 +20,7 @@ import numpy as np
 
 from instar_dask.constants import MARS_OMEGA_RAD_S
 from instar_dask.core.lowlevel import njit
-from instar_dask.core.rotations import dcm_to_quat, quat_to_dcm
+from instar_dask.core.rotations import dcm_to_quat, matmul3, quat_to_dcm
 
 OMEGA = MARS_OMEGA_RAD_S
 
@@ -137,24 +137,33 @@ def wind_frame(r, v_rel, lift_sign):
     return C
 
 
+@njit(inline="always")
+def _matrix(a00, a01, a02, a10, a11, a12, a20, a21, a22):
+    """The 3x3 array of nine values, row by row (numba builds a nested list literal slowly)."""
+    A = np.empty((3, 3))
+    A[0, 0], A[0, 1], A[0, 2] = a00, a01, a02
+    A[1, 0], A[1, 1], A[1, 2] = a10, a11, a12
+    A[2, 0], A[2, 1], A[2, 2] = a20, a21, a22
+    return A
+
+
 @njit
 def body_from_wind(alpha, beta):
     """C_b/w = R2(alpha) R3(-beta): body components of V are V [ca cb, sb, sa cb]."""
     ca, sa = math.cos(alpha), math.sin(alpha)
     cb, sb = math.cos(beta), math.sin(beta)
-    R3 = np.array([[cb, -sb, 0.0], [sb, cb, 0.0], [0.0, 0.0, 1.0]])
-    R2 = np.array([[ca, 0.0, -sa], [0.0, 1.0, 0.0], [sa, 0.0, ca]])
-    return R2 @ R3
+    return matmul3(_matrix(ca, 0.0, -sa, 0.0, 1.0, 0.0, sa, 0.0, ca), _matrix(cb, -sb, 0.0, sb, cb, 0.0, 0.0, 0.0, 1.0))
 
 
 @njit
 def bank_rotation(sigma):
     """R1(sigma) (3x3)."""
     c, s = math.cos(sigma), math.sin(sigma)
-    return np.array([[1.0, 0.0, 0.0], [0.0, c, s], [0.0, -s, c]])
+    return _matrix(1.0, 0.0, 0.0, 0.0, c, s, 0.0, -s, c)
 
 
 C_B_DS = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])
+C_DS_B = np.ascontiguousarray(C_B_DS.T)
 
 
 @njit
@@ -210,11 +219,11 @@ def slerp(q0, q1, s):
 def guidance_dcm(t, r, v, g):
     """C_DS/M (3x3) of the entry trim attitude at time t for state (r, v) in M."""
     v_rel = np.array([v[0] + OMEGA * r[1], v[1] - OMEGA * r[0], v[2]])
-    Cw = bank_rotation(bank_angle(t, g)) @ wind_frame(r, v_rel, g[G_LIFT_SIGN])
-    Cb = body_from_wind(angle_of_attack(t, g), 0.0) @ Cw
+    Cw = matmul3(bank_rotation(bank_angle(t, g)), wind_frame(r, v_rel, g[G_LIFT_SIGN]))
+    Cb = matmul3(body_from_wind(angle_of_attack(t, g), 0.0), Cw)
     d = oscillation(t, g)
-    Cb = _small_rotation(d[0], d[1], d[2]) @ Cb
-    return C_B_DS.T @ Cb
+    Cb = matmul3(_small_rotation(d[0], d[1], d[2]), Cb)
+    return matmul3(C_DS_B, Cb)
 
 
 @njit

@@ -19,7 +19,7 @@ from instar_dask.constants import MARS_OMEGA_RAD_S, MARS_R_SPECIFIC_J_KG_K
 from instar_dask.core.frames import wind_angles
 from instar_dask.core.gravity import j2_components
 from instar_dask.core.lowlevel import njit
-from instar_dask.core.rotations import quat_to_dcm
+from instar_dask.core.rotations import matmul3, matvec3, quat_to_dcm, tmatvec3
 from instar_dask.synth.atmosphere import _hermite, atmosphere_at
 from instar_dask.synth.attitude import C_B_DS, attitude, smoothstep
 
@@ -102,8 +102,8 @@ def evaluate(t, r, v, vp, gp, atab, mtab, aparams, atable):
     qbar = 0.5 * rho * V * V
     m = mass_at(t, vp)
     A_ds = quat_to_dcm(q)
-    C_bM = C_B_DS @ A_ds
-    vb = C_bM @ vrel
+    C_bM = matmul3(C_B_DS, A_ds)
+    vb = matvec3(C_bM, vrel)
     alpha, beta, alpha_t = wind_angles(vb)
     ca, cnt = aero_coefficients(mach, alpha_t, vp, atab, mtab)
     # normal force along the crossflow direction (c_y, c_z) of the body velocity
@@ -113,7 +113,7 @@ def evaluate(t, r, v, vp, gp, atab, mtab, aparams, atable):
     kappa = 1.0 + (vp[V_KAPPA_DS] - 1.0) * smoothstep((t - vp[V_T_BS]) / vp[V_TAU_SEP])
     qs = qbar * vp[V_SREF] * kappa
     fb = np.array([-ca * qs, cnt * cy_dir * qs, cnt * cz_dir * qs])
-    f = C_bM.T @ fb
+    f = tmatvec3(C_bM, fb)
     # parachute drag along -V_rel, inflating over tau_chute, released at backshell separation
     chute = smoothstep((t - vp[V_T_CHUTE]) / vp[V_TAU_CHUTE]) * (1.0 - smoothstep((t - vp[V_T_BS]) / vp[V_TAU_SEP]))
     if chute > 0.0 and V > 0.0:

@@ -86,3 +86,15 @@ def test_kinematics_matrix_matches_constant_rate_rotation(q, w):
 def test_skew_is_cross_product():
     a, b = np.array([1.0, -2.0, 0.5]), np.array([0.3, 0.7, -1.1])
     np.testing.assert_allclose(rot.skew(a) @ b, np.cross(a, b), atol=1e-15)
+
+
+@settings(max_examples=50, deadline=None)
+@given(quats, quats)
+def test_3x3_products_are_numpys_and_the_same_bits_as_a_fixed_sum_order(q, p):
+    A, B, v = rot.quat_to_dcm(q), rot.quat_to_dcm(p), np.asarray(p[:3])
+    np.testing.assert_allclose(rot.matmul3(A, B), A @ B, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(rot.matvec3(A, v), A @ v, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(rot.tmatvec3(A, v), A.T @ v, rtol=0, atol=1e-15)
+    # the sum k = 0, 1, 2 in order, with no fused multiply-add: reproducible on every CPU
+    i, j = 1, 2
+    assert rot.matmul3(A, B)[i, j] == (A[i, 0] * B[0, j] + A[i, 1] * B[1, j]) + A[i, 2] * B[2, j]
