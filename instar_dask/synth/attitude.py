@@ -60,6 +60,24 @@ def smoothstep(x):
     return x * x * x * (10.0 - 15.0 * x + 6.0 * x * x)
 
 
+@njit(inline="always")
+def vector3(a, b, c):
+    """The array [a, b, c] (numba compiles and runs a list literal's ``np.array`` slowly)."""
+    out = np.empty(3)
+    out[0], out[1], out[2] = a, b, c
+    return out
+
+
+@njit(inline="always")
+def _matrix(a00, a01, a02, a10, a11, a12, a20, a21, a22):
+    """The 3x3 array of nine values, row by row (numba builds a nested list literal slowly)."""
+    A = np.empty((3, 3))
+    A[0, 0], A[0, 1], A[0, 2] = a00, a01, a02
+    A[1, 0], A[1, 1], A[1, 2] = a10, a11, a12
+    A[2, 0], A[2, 1], A[2, 2] = a20, a21, a22
+    return A
+
+
 @njit
 def bank_angle(t, g):
     """Bank angle sigma(t) [rad]: pre-guidance, range control with three reversals, heading
@@ -123,28 +141,15 @@ def oscillation(t, g):
 def wind_frame(r, v_rel, lift_sign):
     """C_w0/M (3x3): rows x_w = V_rel/|V_rel|, y_w, z_w = -lift_sign * (lift-up direction)."""
     V = math.sqrt(v_rel[0] ** 2 + v_rel[1] ** 2 + v_rel[2] ** 2)
-    x = v_rel / V
+    x0, x1, x2 = v_rel[0] / V, v_rel[1] / V, v_rel[2] / V
     rn = math.sqrt(r[0] ** 2 + r[1] ** 2 + r[2] ** 2)
-    up = r / rn
-    up = up - (up[0] * x[0] + up[1] * x[1] + up[2] * x[2]) * x
-    up = up / math.sqrt(up[0] ** 2 + up[1] ** 2 + up[2] ** 2)
-    z = -lift_sign * up
-    y = np.array([z[1] * x[2] - z[2] * x[1], z[2] * x[0] - z[0] * x[2], z[0] * x[1] - z[1] * x[0]])
-    C = np.empty((3, 3))
-    C[0] = x
-    C[1] = y
-    C[2] = z
-    return C
-
-
-@njit(inline="always")
-def _matrix(a00, a01, a02, a10, a11, a12, a20, a21, a22):
-    """The 3x3 array of nine values, row by row (numba builds a nested list literal slowly)."""
-    A = np.empty((3, 3))
-    A[0, 0], A[0, 1], A[0, 2] = a00, a01, a02
-    A[1, 0], A[1, 1], A[1, 2] = a10, a11, a12
-    A[2, 0], A[2, 1], A[2, 2] = a20, a21, a22
-    return A
+    u0, u1, u2 = r[0] / rn, r[1] / rn, r[2] / rn
+    d = u0 * x0 + u1 * x1 + u2 * x2
+    u0, u1, u2 = u0 - d * x0, u1 - d * x1, u2 - d * x2
+    n = math.sqrt(u0 ** 2 + u1 ** 2 + u2 ** 2)
+    u0, u1, u2 = u0 / n, u1 / n, u2 / n
+    z0, z1, z2 = -lift_sign * u0, -lift_sign * u1, -lift_sign * u2
+    return _matrix(x0, x1, x2, z1 * x2 - z2 * x1, z2 * x0 - z0 * x2, z0 * x1 - z1 * x0, z0, z1, z2)
 
 
 @njit
@@ -171,18 +176,14 @@ def nadir_attitude(r, azimuth):
     """C_DS/M (3x3) with +z_DS toward the planet centre and +x_DS horizontal at ``azimuth``
     (from local north toward east)."""
     rn = math.sqrt(r[0] ** 2 + r[1] ** 2 + r[2] ** 2)
-    z = -r / rn
-    north = np.array([0.0, 0.0, 1.0]) + z[2] * z  # spin axis minus its radial part (z = -up)
-    north = north / math.sqrt(north[0] ** 2 + north[1] ** 2 + north[2] ** 2)
-    east = np.array([north[1] * z[2] - north[2] * z[1], north[2] * z[0] - north[0] * z[2],
-                     north[0] * z[1] - north[1] * z[0]])  # north x down = east
-    x = math.cos(azimuth) * north + math.sin(azimuth) * east
-    y = np.array([z[1] * x[2] - z[2] * x[1], z[2] * x[0] - z[0] * x[2], z[0] * x[1] - z[1] * x[0]])
-    C = np.empty((3, 3))
-    C[0] = x
-    C[1] = y
-    C[2] = z
-    return C
+    z0, z1, z2 = -r[0] / rn, -r[1] / rn, -r[2] / rn
+    n0, n1, n2 = 0.0 + z2 * z0, 0.0 + z2 * z1, 1.0 + z2 * z2  # spin axis minus its radial part (z = -up)
+    nn = math.sqrt(n0 ** 2 + n1 ** 2 + n2 ** 2)
+    n0, n1, n2 = n0 / nn, n1 / nn, n2 / nn
+    e0, e1, e2 = n1 * z2 - n2 * z1, n2 * z0 - n0 * z2, n0 * z1 - n1 * z0  # north x down = east
+    ca, sa = math.cos(azimuth), math.sin(azimuth)
+    x0, x1, x2 = ca * n0 + sa * e0, ca * n1 + sa * e1, ca * n2 + sa * e2
+    return _matrix(x0, x1, x2, z1 * x2 - z2 * x1, z2 * x0 - z0 * x2, z0 * x1 - z1 * x0, z0, z1, z2)
 
 
 def azimuth_of(C_DS_M, r):
@@ -202,23 +203,31 @@ def slerp(q0, q1, s):
     qb = q1.copy()
     if d < 0.0:
         d = -d
-        qb = -qb
+        for i in range(4):
+            qb[i] = -qb[i]
     if s <= 0.0:
         return q0.copy()
     if s >= 1.0:
         return qb
+    out = np.empty(4)
     if d > 0.9999999999:
-        out = (1.0 - s) * q0 + s * qb
+        for i in range(4):
+            out[i] = (1.0 - s) * q0[i] + s * qb[i]
     else:
         th = math.acos(d)
-        out = (math.sin((1.0 - s) * th) * q0 + math.sin(s * th) * qb) / math.sin(th)
-    return out / math.sqrt(out[0] ** 2 + out[1] ** 2 + out[2] ** 2 + out[3] ** 2)
+        a, b, c = math.sin((1.0 - s) * th), math.sin(s * th), math.sin(th)
+        for i in range(4):
+            out[i] = (a * q0[i] + b * qb[i]) / c
+    n = math.sqrt(out[0] ** 2 + out[1] ** 2 + out[2] ** 2 + out[3] ** 2)
+    for i in range(4):
+        out[i] = out[i] / n
+    return out
 
 
 @njit
 def guidance_dcm(t, r, v, g):
     """C_DS/M (3x3) of the entry trim attitude at time t for state (r, v) in M."""
-    v_rel = np.array([v[0] + OMEGA * r[1], v[1] - OMEGA * r[0], v[2]])
+    v_rel = vector3(v[0] + OMEGA * r[1], v[1] - OMEGA * r[0], v[2])
     Cw = matmul3(bank_rotation(bank_angle(t, g)), wind_frame(r, v_rel, g[G_LIFT_SIGN]))
     Cb = matmul3(body_from_wind(angle_of_attack(t, g), 0.0), Cw)
     d = oscillation(t, g)

@@ -21,7 +21,7 @@ from instar_dask.core.gravity import j2_components
 from instar_dask.core.lowlevel import njit
 from instar_dask.core.rotations import matmul3, matvec3, quat_to_dcm, tmatvec3
 from instar_dask.synth.atmosphere import _hermite, atmosphere_at
-from instar_dask.synth.attitude import C_B_DS, attitude, smoothstep
+from instar_dask.synth.attitude import C_B_DS, attitude, smoothstep, vector3
 
 OMEGA = MARS_OMEGA_RAD_S
 
@@ -93,7 +93,7 @@ def evaluate(t, r, v, vp, gp, atab, mtab, aparams, atable):
     gx, gy, gz = j2_components(r[0], r[1], r[2])
     q = attitude(t, r, v, gp)
     out[D_Q:D_Q + 4] = q
-    vrel = np.array([v[0] + OMEGA * r[1], v[1] - OMEGA * r[0], v[2]])
+    vrel = vector3(v[0] + OMEGA * r[1], v[1] - OMEGA * r[0], v[2])
     out[D_VREL:D_VREL + 3] = vrel
     rn = math.sqrt(r[0] ** 2 + r[1] ** 2 + r[2] ** 2)
     rho, P, T = atmosphere_at(rn, aparams, atable)
@@ -112,14 +112,16 @@ def evaluate(t, r, v, vp, gp, atab, mtab, aparams, atable):
     cz_dir = vb[2] / cross if cross > 0.0 else 0.0
     kappa = 1.0 + (vp[V_KAPPA_DS] - 1.0) * smoothstep((t - vp[V_T_BS]) / vp[V_TAU_SEP])
     qs = qbar * vp[V_SREF] * kappa
-    fb = np.array([-ca * qs, cnt * cy_dir * qs, cnt * cz_dir * qs])
+    fb = vector3(-ca * qs, cnt * cy_dir * qs, cnt * cz_dir * qs)
     f = tmatvec3(C_bM, fb)
     # parachute drag along -V_rel, inflating over tau_chute, released at backshell separation
     chute = smoothstep((t - vp[V_T_CHUTE]) / vp[V_TAU_CHUTE]) * (1.0 - smoothstep((t - vp[V_T_BS]) / vp[V_TAU_SEP]))
     if chute > 0.0 and V > 0.0:
         d = qbar * vp[V_CDA_CHUTE] * chute / V
-        f -= d * vrel
-    f /= m
+        for i in range(3):
+            f[i] = f[i] - d * vrel[i]
+    for i in range(3):
+        f[i] = f[i] / m
     out[D_SF:D_SF + 3] = f
     out[D_ACC] = f[0] + gx
     out[D_ACC + 1] = f[1] + gy
@@ -156,16 +158,24 @@ def integrate(y0, t0, h, n_steps, vp, gp, atab, mtab, aparams, atable, record):
     Y = np.empty((n_rec, 6))
     F = np.empty((n_rec, 3))
     y = y0.copy()
+    ys = np.empty(6)  # the stage states y + c h k
     t = t0
     for k in range(n_steps):
         k1, d = _deriv(t, y, vp, gp, atab, mtab, aparams, atable)
         if record:
             Y[k] = y
             F[k] = d[D_SF:D_SF + 3]
-        k2, _ = _deriv(t + 0.5 * h, y + 0.5 * h * k1, vp, gp, atab, mtab, aparams, atable)
-        k3, _ = _deriv(t + 0.5 * h, y + 0.5 * h * k2, vp, gp, atab, mtab, aparams, atable)
-        k4, _ = _deriv(t + h, y + h * k3, vp, gp, atab, mtab, aparams, atable)
-        y = y + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        for i in range(6):
+            ys[i] = y[i] + 0.5 * h * k1[i]
+        k2, _ = _deriv(t + 0.5 * h, ys, vp, gp, atab, mtab, aparams, atable)
+        for i in range(6):
+            ys[i] = y[i] + 0.5 * h * k2[i]
+        k3, _ = _deriv(t + 0.5 * h, ys, vp, gp, atab, mtab, aparams, atable)
+        for i in range(6):
+            ys[i] = y[i] + h * k3[i]
+        k4, _ = _deriv(t + h, ys, vp, gp, atab, mtab, aparams, atable)
+        for i in range(6):
+            y[i] = y[i] + (h / 6.0) * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
         t = t0 + (k + 1) * h
     _, d = _deriv(t, y, vp, gp, atab, mtab, aparams, atable)
     Y[n_rec - 1] = y
