@@ -76,7 +76,8 @@ def _fig_coverage(s: dict, out: Path):
         ax.grid(alpha=0.3)
     axes[0].set_ylabel("observed coverage")
     axes[0].legend(fontsize=7, loc="upper left")
-    fig.suptitle("Coverage of the central 50 / 68 / 95 % intervals against their nominal level")
+    fig.suptitle("Coverage of the central 50 / 68 / 95 % intervals against their nominal level" if len(combos) > 1
+                 else "Coverage against the nominal level")  # one panel: a title that fits its width
     cap = ("Fraction of flights whose truth lies inside each central interval of the reconstruction, per quantity "
            "(coloured: lsd_1..3; lines without markers' labels: the state at parachute deployment; grey dots: the "
            "24 parameters), against the nominal level; grey, the binomial 95 % band of a calibrated "
