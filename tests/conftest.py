@@ -6,6 +6,20 @@ import pytest
 from instar_dask.inputs.msl import load_msl
 
 
+@pytest.hookimpl(tryfirst=True)
+def pytest_sessionstart(session):
+    """With pytest-xdist, compile the MSL kernels once (the product's warm-up process) before
+    the workers start: two processes saving different signatures of one numba function at once
+    can corrupt its cache index (numba has no lock on it; numba issue #10128)."""
+    if hasattr(session.config, "workerinput") or not session.config.getoption("numprocesses", None):
+        return
+    from pathlib import Path
+
+    from instar_dask.engine import warmup
+
+    warmup.start(Path(__file__).resolve().parent.parent / "pipelines" / "smoke.toml").finish()
+
+
 @pytest.fixture(scope="session")
 def msl():
     return load_msl()
