@@ -34,6 +34,24 @@ def skew(v):
 
 
 @njit(inline="always")
+def vector3(a, b, c):
+    """The array [a, b, c] (numba compiles and runs a list literal's ``np.array`` slowly)."""
+    out = np.empty(3)
+    out[0], out[1], out[2] = a, b, c
+    return out
+
+
+@njit(inline="always")
+def matrix3(a00, a01, a02, a10, a11, a12, a20, a21, a22):
+    """The 3x3 array of nine values, row by row (numba builds a nested list literal slowly)."""
+    A = np.empty((3, 3))
+    A[0, 0], A[0, 1], A[0, 2] = a00, a01, a02
+    A[1, 0], A[1, 1], A[1, 2] = a10, a11, a12
+    A[2, 0], A[2, 1], A[2, 2] = a20, a21, a22
+    return A
+
+
+@njit(inline="always")
 def matmul3(A, B):
     """A B (3x3 by 3x3) in plain float64 arithmetic, each element summed over k = 0, 1, 2 in
     order: numba's ``@`` calls BLAS, whose call costs ~0.5 us per 3x3 product and whose kernels

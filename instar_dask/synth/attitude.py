@@ -20,7 +20,7 @@ import numpy as np
 
 from instar_dask.constants import MARS_OMEGA_RAD_S
 from instar_dask.core.lowlevel import njit
-from instar_dask.core.rotations import dcm_to_quat, matmul3, quat_to_dcm
+from instar_dask.core.rotations import dcm_to_quat, matmul3, matrix3, quat_to_dcm, r1, r2, vector3
 
 OMEGA = MARS_OMEGA_RAD_S
 
@@ -58,24 +58,6 @@ def smoothstep(x):
     if x >= 1.0:
         return 1.0
     return x * x * x * (10.0 - 15.0 * x + 6.0 * x * x)
-
-
-@njit(inline="always")
-def vector3(a, b, c):
-    """The array [a, b, c] (numba compiles and runs a list literal's ``np.array`` slowly)."""
-    out = np.empty(3)
-    out[0], out[1], out[2] = a, b, c
-    return out
-
-
-@njit(inline="always")
-def _matrix(a00, a01, a02, a10, a11, a12, a20, a21, a22):
-    """The 3x3 array of nine values, row by row (numba builds a nested list literal slowly)."""
-    A = np.empty((3, 3))
-    A[0, 0], A[0, 1], A[0, 2] = a00, a01, a02
-    A[1, 0], A[1, 1], A[1, 2] = a10, a11, a12
-    A[2, 0], A[2, 1], A[2, 2] = a20, a21, a22
-    return A
 
 
 @njit
@@ -149,22 +131,7 @@ def wind_frame(r, v_rel, lift_sign):
     n = math.sqrt(u0 ** 2 + u1 ** 2 + u2 ** 2)
     u0, u1, u2 = u0 / n, u1 / n, u2 / n
     z0, z1, z2 = -lift_sign * u0, -lift_sign * u1, -lift_sign * u2
-    return _matrix(x0, x1, x2, z1 * x2 - z2 * x1, z2 * x0 - z0 * x2, z0 * x1 - z1 * x0, z0, z1, z2)
-
-
-@njit
-def body_from_wind(alpha, beta):
-    """C_b/w = R2(alpha) R3(-beta): body components of V are V [ca cb, sb, sa cb]."""
-    ca, sa = math.cos(alpha), math.sin(alpha)
-    cb, sb = math.cos(beta), math.sin(beta)
-    return matmul3(_matrix(ca, 0.0, -sa, 0.0, 1.0, 0.0, sa, 0.0, ca), _matrix(cb, -sb, 0.0, sb, cb, 0.0, 0.0, 0.0, 1.0))
-
-
-@njit
-def bank_rotation(sigma):
-    """R1(sigma) (3x3)."""
-    c, s = math.cos(sigma), math.sin(sigma)
-    return _matrix(1.0, 0.0, 0.0, 0.0, c, s, 0.0, -s, c)
+    return matrix3(x0, x1, x2, z1 * x2 - z2 * x1, z2 * x0 - z0 * x2, z0 * x1 - z1 * x0, z0, z1, z2)
 
 
 C_B_DS = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])
@@ -183,7 +150,7 @@ def nadir_attitude(r, azimuth):
     e0, e1, e2 = n1 * z2 - n2 * z1, n2 * z0 - n0 * z2, n0 * z1 - n1 * z0  # north x down = east
     ca, sa = math.cos(azimuth), math.sin(azimuth)
     x0, x1, x2 = ca * n0 + sa * e0, ca * n1 + sa * e1, ca * n2 + sa * e2
-    return _matrix(x0, x1, x2, z1 * x2 - z2 * x1, z2 * x0 - z0 * x2, z0 * x1 - z1 * x0, z0, z1, z2)
+    return matrix3(x0, x1, x2, z1 * x2 - z2 * x1, z2 * x0 - z0 * x2, z0 * x1 - z1 * x0, z0, z1, z2)
 
 
 def azimuth_of(C_DS_M, r):
@@ -228,8 +195,8 @@ def slerp(q0, q1, s):
 def guidance_dcm(t, r, v, g):
     """C_DS/M (3x3) of the entry trim attitude at time t for state (r, v) in M."""
     v_rel = vector3(v[0] + OMEGA * r[1], v[1] - OMEGA * r[0], v[2])
-    Cw = matmul3(bank_rotation(bank_angle(t, g)), wind_frame(r, v_rel, g[G_LIFT_SIGN]))
-    Cb = matmul3(body_from_wind(angle_of_attack(t, g), 0.0), Cw)
+    Cw = matmul3(r1(bank_angle(t, g)), wind_frame(r, v_rel, g[G_LIFT_SIGN]))
+    Cb = matmul3(r2(angle_of_attack(t, g)), Cw)  # C_b/w = R2(alpha) (no sideslip)
     d = oscillation(t, g)
     Cb = matmul3(_small_rotation(d[0], d[1], d[2]), Cb)
     return matmul3(C_DS_B, Cb)

@@ -19,9 +19,9 @@ from instar_dask.constants import MARS_OMEGA_RAD_S, MARS_R_SPECIFIC_J_KG_K
 from instar_dask.core.frames import wind_angles
 from instar_dask.core.gravity import j2_components
 from instar_dask.core.lowlevel import njit
-from instar_dask.core.rotations import matmul3, matvec3, quat_to_dcm, tmatvec3
+from instar_dask.core.rotations import matmul3, matvec3, quat_to_dcm, tmatvec3, vector3
 from instar_dask.synth.atmosphere import _hermite, atmosphere_at
-from instar_dask.synth.attitude import C_B_DS, attitude, smoothstep, vector3
+from instar_dask.synth.attitude import C_B_DS, attitude, smoothstep
 
 OMEGA = MARS_OMEGA_RAD_S
 
