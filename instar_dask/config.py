@@ -239,6 +239,9 @@ class CalibrationConfig:
     policies: tuple[str, ...] = ("instar", "smc")
     truth_step_s: float = 0.0025  # the flights' truth integration step (the IMU step / 2)
     keep_runs: bool = False  # keep each flight's run stores and flight files (else deleted once recorded)
+    # "conditioned": with the landing noise term, the derived quantities (state at parachute
+    # deployment) of each case carry its noise draw's own effect (problems.imu_noise) [choice]
+    noise_state: str = "none"
 
 
 @dataclass(frozen=True)
@@ -291,6 +294,7 @@ CHOICES = {
     "smc.proposal": ("subspace", "gaussian", "student_t", "beaumont"),
     "downselect.constraint": ("landing_site", "none"),
     "downselect.landing_noise": ("none", "imu"),
+    "calibration.noise_state": ("none", "conditioned"),
     "storage.keep_profiles": ("valid", "all", "none"),
     "atmosphere.out_of_table": ("clamp", "fail"),
     "fads.mach_mode": ("pressure", "velocity"),
@@ -505,6 +509,10 @@ def _check_combinations(cfg: RunConfig) -> None:
         raise ConfigError(f'downselect.landing_noise = "{cfg.downselect.landing_noise}": the IMU-noise term of the '
                           'landing point needs constraint = "landing_site" and problem.kind = "msl_strapdown" (got '
                           f'"{cfg.downselect.constraint}", "{cfg.problem.kind}"); set landing_noise = "none"')
+    if cal.noise_state != "none" and cfg.downselect.landing_noise == "none":
+        raise ConfigError(f'calibration.noise_state = "{cal.noise_state}" conditions the derived quantities on each '
+                          'case\'s landing-noise draw, but downselect.landing_noise = "none" (no draw); set '
+                          'landing_noise = "imu" or noise_state = "none"')
     if cfg.downselect.policy == "smc" and cfg.downselect.constraint == "none":
         raise ConfigError('downselect.policy = "smc" with constraint = "none": the weighted posterior needs '
                           'redundant data to weigh by; use policy = "instar" (one a-priori Monte Carlo iteration)')

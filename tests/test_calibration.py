@@ -1,5 +1,6 @@
 """Calibration statistics against exact oracles, and a miniature study for the plumbing."""
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -127,6 +128,12 @@ def test_every_pipeline_loads_and_the_noise_study_reuses_the_noisy_flights(tmp_p
     sub = sub_config(fix, 3, "noisy", "smc", tmp_path / "f.zarr", tmp_path / "run").config
     assert sub.downselect.landing_noise == "imu" and sub.downselect.policy == "smc" and sub.seed == main.seed + 3
     assert main.downselect.landing_noise == "none"
+    # the full fix: the same reconstructions, the derived states conditioned on each case's draw
+    state = configs["msl_calibration_noise_state"].config
+    assert state.calibration.noise_state == "conditioned" and fix.config.calibration.noise_state == "none"
+    same = dataclasses.replace(state, name=fix.config.name, description=fix.config.description, out=fix.config.out,
+                               calibration=dataclasses.replace(state.calibration, noise_state="none"))
+    assert same.config_hash == fix.config.config_hash
 
 
 def test_the_summary_names_the_noise_term():
@@ -137,3 +144,5 @@ def test_the_summary_names_the_noise_term():
     s = {"units_done": 0, "flights": 3, "policies": {}, "landing_noise": "imu"}
     assert 'IMU-noise term ([downselect] landing_noise = "imu")' in summary_text(s)
     assert "IMU-noise" not in summary_text(s | {"landing_noise": "none"})
+    assert 'noise_state = "conditioned"' in summary_text(s | {"noise_state": "conditioned"})
+    assert "noise_state" not in summary_text(s)

@@ -12,8 +12,13 @@ from scipy import stats
 
 from instar_dask.inputs.msl import ImuNoiseLaw
 from instar_dask.problems.constraints import LandingSite
-from instar_dask.problems.imu_noise import landing_scatter, noise_covariance
-from instar_dask.problems.sampling import landing_noise_normals
+from instar_dask.problems.imu_noise import (
+    condition_on_noise,
+    landing_scatter,
+    noise_covariance,
+    regression,
+)
+from instar_dask.problems.sampling import landing_noise_normals, noise_state_normals
 from tests.conftest import run_cli, write_smoke_config
 
 DT = 0.005
@@ -75,6 +80,33 @@ def test_noise_draws_belong_to_their_case():
     assert not np.array_equal(landing_noise_normals(7, 3, [3]), a[[3]])
 
 
+def test_the_regression_is_the_conditional_law_of_a_joint_gaussian():
+    """(x, y) jointly Gaussian (m = 4, 3; a random covariance): the sample regression of 40,000
+    draws gives the analytic B = Σ_xy Σ_yy⁻¹ and R = Σ_xx − B Σ_yx (within 5 %), and the
+    conditioned draws at a fixed ε have mean value + B ε and covariance R (scipy's law of the
+    conditional: the same formula, so the check is the sampling, not the algebra)."""
+    rng = np.random.default_rng(5)
+    A = rng.standard_normal((7, 7))
+    cov = A @ A.T + 0.5 * np.eye(7)
+    s = stats.multivariate_normal(np.zeros(7), cov).rvs(40_000, random_state=rng)
+    B, R = regression(s[:, :4], s[:, 4:])
+    b_ex = cov[:4, 4:] @ np.linalg.inv(cov[4:, 4:])
+    r_ex = cov[:4, :4] - b_ex @ cov[4:, :4]
+    assert np.abs(B - b_ex).max() < 0.05 * np.abs(b_ex).max()
+    assert np.abs(R - r_ex).max() < 0.05 * np.abs(r_ex).max()
+    n, eps = 40_000, np.array([1.0, -2.0, 0.5])
+    vals = np.tile([10.0, 20.0, 30.0, 40.0], (n, 1))
+    got = condition_on_noise(vals, np.tile(eps, (n, 1)), b_ex, r_ex, rng.standard_normal((n, 4)))
+    se = np.sqrt(np.diag(r_ex) / n)
+    assert np.all(np.abs(got.mean(axis=0) - (vals[0] + b_ex @ eps)) < 5 * se)
+    assert np.abs(np.cov(got, rowvar=False) - r_ex).max() < 0.05 * np.abs(r_ex).max()
+    # a case's draw is its own: the same rows from any subset
+    w = noise_state_normals(3, 1, np.arange(6), 4)
+    assert np.array_equal(noise_state_normals(3, 1, [4, 1], 4), w[[4, 1]])
+    sub = condition_on_noise(vals[:6], np.tile(eps, (6, 1)), b_ex, r_ex, w)
+    assert np.array_equal(condition_on_noise(vals[[4, 1]], np.tile(eps, (2, 1)), b_ex, r_ex, w[[4, 1]]), sub[[4, 1]])
+
+
 @pytest.fixture(scope="module")
 def noise_problem(flight_paths, tmp_path_factory):
     """The smoke pipeline on seed 1 flown with IMU noise only, with the term (32 realisations)."""
@@ -114,6 +146,45 @@ def test_the_monte_carlo_sizes_the_flights_own_noise_draw(noise_problem, flight_
     a = landing_scatter(sim, x, law, 2, 5)
     assert np.array_equal(a, landing_scatter(sim, x, law, 2, 5))
     assert np.array_equal(noise_covariance(a), np.cov(a.T))
+
+
+def test_the_noise_effect_at_parachute_deployment_follows_from_its_landing_effect(noise_problem, flight_paths):
+    """The same two flights: the noise draw's effect on the state at parachute deployment
+    (δ: noise-only minus perfect, the truth's initial state) is predicted by its landing
+    effect ε through the Monte Carlo's regression δ | ε ~ N(B ε, R): δ − B ε is plausible under
+    the regression's predictive law (Hotelling's T² below its 99.9 % point; measured: δ's
+    position (-13.9, 4.0, -24.0) m against B ε (-11.0, 4.1, -23.7) m, T² 24 of 41), and
+    conditioning removes most of the spread (R's position σ under a fifth of δ's; measured on
+    a calibration flight: 1-2.5 m of 17-33 m)."""
+    from instar_dask.engine.calibration import DERIVED
+    from instar_dask.inputs.flight import imu_record, load_flight
+    from instar_dask.problems.strapdown import reconstruct_block
+
+    t_pd = float(noise_problem.events["parachute_deployment"])
+    scatter = noise_problem.landing_noise_scatter()
+    B, R = scatter.conditional(t_pd, DERIVED)
+    sim = noise_problem.recipe().build()
+    land, at_pd = [], []
+    for name in ("seed1_noise_only", "seed1_perfect"):
+        tree = load_flight(flight_paths[name])
+        rec = imu_record(tree)
+        i = int(np.searchsorted(rec.time, t_pd))
+        res = reconstruct_block(rec, tree["truth"]["initial_state"].values[None, :], np.zeros((1, 15)),
+                                output_steps=np.array([i - 1, i, i + 1]))
+        land.append(sim.landing_mcmf(res.final_state[:, :3])[0])
+        at_pd.append([np.interp(t_pd, res.time, res.quantity(q)[0]) for q in DERIVED])
+    eps, delta = land[0] - land[1], np.subtract(*at_pd)
+    r = delta - B @ eps
+    # a new draw against a regression fitted to S realisations: Hotelling's T² (R is their
+    # sample covariance about the fit, divisor S - 1; ν = S - 4 degrees of freedom)
+    S, m = scatter.points.shape[0], len(DERIVED)
+    nu = S - 4
+    y = scatter.points - scatter.points.mean(axis=0)
+    h = 1.0 / S + float(eps @ np.linalg.solve(y.T @ y, eps))
+    t2 = float(r @ np.linalg.solve(R * (S - 1) / nu, r)) / (1.0 + h)
+    assert t2 < nu * m / (nu - m + 1) * stats.f.ppf(0.999, m, nu - m + 1), (delta, B @ eps, t2)
+    spread = np.cov(scatter.at(t_pd, DERIVED), rowvar=False)
+    assert np.all(np.sqrt(np.diag(R)[:3]) < 0.2 * np.sqrt(np.diag(spread)[:3]))
 
 
 def test_a_run_with_the_noise_term_records_it_and_replays_a_case(synth_flight_path, tmp_path):
@@ -161,6 +232,10 @@ def test_the_term_needs_a_landing_site(tmp_path, synth_flight_path):
     cfg.write_text(cfg.read_text().replace('landing_noise = "imu"', 'landing_noise = "gps"')
                    .replace('constraint = "none"\n', ""))
     with pytest.raises(ConfigError, match="landing_noise"):
+        load_config(cfg)
+    cfg.write_text(cfg.read_text().replace('landing_noise = "gps"', 'landing_noise = "none"')
+                   + '\n[calibration]\nnoise_state = "conditioned"\n')
+    with pytest.raises(ConfigError, match='noise_state = "conditioned".*landing_noise = "none"'):
         load_config(cfg)
 
 

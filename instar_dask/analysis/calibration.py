@@ -19,7 +19,8 @@ def study_summary(path) -> dict:
     ds = open_study(path).load()
     names = [str(q) for q in ds["quantity"].values]
     out = {"flights": int(ds.sizes["flight"]), "quantities": names, "levels": list(LEVELS), "policies": {},
-           "landing_noise": _landing_noise(ds.attrs.get("config_toml", ""))}
+           "landing_noise": _landing_noise(ds.attrs.get("config_toml", "")),
+           "noise_state": _setting(ds.attrs.get("config_toml", ""), "calibration", "noise_state")}
     status = ds["status"].values  # (flight, condition, policy)
     out["units_done"] = int((status >= 0).all(axis=(1, 2)).sum())  # flights recorded under every condition
     for p, policy in enumerate(ds["policy"].values):
@@ -48,10 +49,15 @@ def study_summary(path) -> dict:
 
 def _landing_noise(config_toml: str) -> str:
     """The study's [downselect] landing_noise ("none" when its config does not set it)."""
+    return _setting(config_toml, "downselect", "landing_noise")
+
+
+def _setting(config_toml: str, section: str, key: str) -> str:
+    """A study's setting of [section] key ("none" when its config does not set it)."""
     import tomllib
 
     try:
-        return str(tomllib.loads(config_toml).get("downselect", {}).get("landing_noise", "none"))
+        return str(tomllib.loads(config_toml).get(section, {}).get(key, "none"))
     except tomllib.TOMLDecodeError:
         return "unknown"
 
@@ -67,6 +73,9 @@ def summary_text(s: dict) -> str:
     if s.get("landing_noise", "none") != "none":
         lines.append(f"reconstructed with the landing point's IMU-noise term ([downselect] landing_noise = "
                      f"\"{s['landing_noise']}\")")
+    if s.get("noise_state", "none") != "none":
+        lines.append("the state at parachute deployment conditioned on each case's noise draw ([calibration] "
+                     f"noise_state = \"{s['noise_state']}\")")
     for policy, per in s["policies"].items():
         for cond, r in per.items():
             n = r["flights_ok"]

@@ -14,7 +14,9 @@ each policy's final sample (:mod:`instar_dask.stats.calibration`), for:
 * the landing-sensitive directions ``lsd_1..3``: with θ = m0 + L u (L the prior's Cholesky
   factor), the right singular vectors v_k of the whitened sensitivity J_w = ∂y/∂u of the
   landing point, by central differences of ±1σ at the prior mean: lsd_k = v_kᵀ L⁻¹ (θ − m0);
-* the inertial position and velocity at parachute deployment (``r_*_pd``, ``v_*_pd``).
+* the inertial position and velocity at parachute deployment (``r_*_pd``, ``v_*_pd``); with
+  ``noise_state = "conditioned"`` (and the landing noise term), each case's carries its own
+  noise draw's effect (problems.imu_noise.condition_on_noise).
 
 Units run one after the other on the client's cluster; the next flights are built on it in
 the meantime. The study resumes where it stopped (:mod:`instar_dask.store.study`).
@@ -121,8 +123,9 @@ def _truth(plan, V: np.ndarray, t_pd: float) -> np.ndarray:
     return np.concatenate([theta, _project(theta, plan, V)[0], pos, vel])
 
 
-def final_sample(run_path: Path, policy: str, nc: int) -> tuple[np.ndarray, np.ndarray | None, float, int]:
-    """(params (n, nc), weights or None, ESS, cases simulated) of a finished run."""
+def final_sample(run_path: Path, policy: str, nc: int):
+    """(params (n, nc), weights or None, ESS, cases simulated, (iteration (n,), case (n,))) of a
+    finished run."""
     from instar_dask.store import RunStore
 
     store = RunStore(run_path)
@@ -132,10 +135,31 @@ def final_sample(run_path: Path, policy: str, nc: int) -> tuple[np.ndarray, np.n
         post = store.read_dataset("posterior")
         w = post["weight"].values
         keep = w > 0
-        return post["params"].values[keep, :nc], w[keep], float(post.attrs["ess"]), cases
-    c = store.read_cases(rows[-1]["iteration"], ["params", "valid"])
-    x = c["params"][c["valid"] == 1][:, :nc]
-    return x, None, float(x.shape[0]), cases
+        ids = (post["iteration"].values[keep], post["case"].values[keep])
+        return post["params"].values[keep, :nc], w[keep], float(post.attrs["ess"]), cases, ids
+    last = rows[-1]["iteration"]
+    c = store.read_cases(last, ["params", "valid"])
+    idx = np.flatnonzero(c["valid"] == 1)
+    x = c["params"][idx][:, :nc]
+    return x, None, float(x.shape[0]), cases, (np.full(idx.size, last), idx)
+
+
+def noise_conditioned(plan, spec, derived: np.ndarray, ids, t_pd: float) -> np.ndarray:
+    """The derived quantities (n, 6) of the final sample's cases ``ids`` (iteration, case) given
+    each case's landing-noise draw ε = L z as it was scored (problems.imu_noise)."""
+    from instar_dask.problems.imu_noise import condition_on_noise
+    from instar_dask.problems.sampling import landing_noise_normals, noise_state_normals
+
+    B, R = plan.problem.landing_noise_scatter().conditional(t_pd, DERIVED)
+    L = plan.problem.constraint.noise_chol
+    its, cases = ids
+    eps, w = np.empty((cases.size, 3)), np.empty((cases.size, len(DERIVED)))
+    for k in np.unique(its):
+        sel = its == k
+        z = landing_noise_normals(spec.seed, int(k), cases[sel])
+        eps[sel] = np.stack([L[j, 0] * z[:, 0] + L[j, 1] * z[:, 1] + L[j, 2] * z[:, 2] for j in range(3)], axis=1)  # as scored
+        w[sel] = noise_state_normals(spec.seed, int(k), cases[sel], len(DERIVED))
+    return condition_on_noise(derived, eps, B, R, w)
 
 
 def sub_config(lc, i: int, condition: str, policy: str, flight: Path, out: Path):
@@ -186,8 +210,10 @@ def run_unit(lc, client, i: int, c: int, flight: Path, runs: Path) -> dict:
             out["wall_s"].append(time.perf_counter() - t0)
             continue
         nc = plan.layout.n_constrained
-        theta, w, ess, cases = final_sample(run_path, policy, nc)
+        theta, w, ess, cases, ids = final_sample(run_path, policy, nc)
         derived = _at_pd(client, spec, theta, t_pd, cfg.iterations.block_size)
+        if cal.noise_state == "conditioned":
+            derived = noise_conditioned(plan, spec, derived, ids, t_pd)
         samples = np.concatenate([theta, _project(theta, plan, V), derived], axis=1)
         st = flight_statistics(samples, w, truth)
         for k in ("mean", "std", "rank", "z", "inside"):
@@ -276,4 +302,4 @@ def _clean(runs: Path, i: int, condition: str, policies, flight: Path) -> None:
     shutil.rmtree(flight, ignore_errors=True)
 
 
-__all__ = ["run_study", "run_unit", "quantities", "synth_settings", "final_sample", "directions"]
+__all__ = ["run_study", "run_unit", "quantities", "synth_settings", "final_sample", "directions", "noise_conditioned"]

@@ -265,6 +265,7 @@ class MslStrapdown(Problem):
     tree: object = None  # the flight (xarray.DataTree), truth group included
     readout_noise: float = math.nan  # IMU per-sample readout noise [m/s^2]
     events: dict = field(default_factory=dict)
+    landing_noise_mc: tuple = ()  # (nominal, samples, seed) of the landing noise term's Monte Carlo, if any
 
     @classmethod
     def from_config(cls, lc, *, flight_path: Path | None = None, aerodb_path: Path | None = None,
@@ -315,12 +316,19 @@ class MslStrapdown(Problem):
             extra_names=tuple(e.name for e in extras), atm_base=atm_base, layout=layout, cp_tables=d.cp)
         constraint = NoConstraint() if cfg.downselect.constraint == "none" else \
             LandingSite(site, t_land, radius, cfg.downselect.mode)
+        noise_mc = ()
         if cfg.downselect.landing_noise == "imu" and landing_noise and constraint.name == "landing_site":
-            constraint = dataclasses.replace(constraint, noise_cov_m2=_imu_noise_cov(
-                recipe, np.asarray(gauss.mean, float), cfg.downselect.landing_noise_samples, cfg.seed))
+            noise_mc = (np.asarray(gauss.mean, float), cfg.downselect.landing_noise_samples, cfg.seed)
+            constraint = dataclasses.replace(constraint, noise_cov_m2=_imu_noise_cov(recipe, *noise_mc))
         return cls(layout=layout, prior=Prior(gauss, extras), constraint=constraint,
                    inputs={"flight": flight_path, "aerodb": aerodb_path}, digests=digests, settings=recipe,
-                   tree=tree, readout_noise=noise, events=events)
+                   tree=tree, readout_noise=noise, events=events, landing_noise_mc=noise_mc)
+
+    def landing_noise_scatter(self):
+        """The landing noise term's noise-only Monte Carlo (problems.imu_noise.NoiseScatter)."""
+        if not self.landing_noise_mc:
+            raise ValueError('this problem has no landing noise term ([downselect] landing_noise = "none")')
+        return imu_noise_scatter(self.settings, *self.landing_noise_mc)
 
     @classmethod
     def warm_up(cls, lc, flight_path: Path | None = None) -> None:
@@ -373,30 +381,39 @@ class MslStrapdown(Problem):
                                 window=self.settings.atmosphere_window)
 
 
-_NOISE_COV: dict = {}  # (flight digest, arc, integrator, nominal, samples, seed) -> Sigma (a process's memo)
+_NOISE_MC: dict = {}  # (flight digest, arc, integrator, nominal, samples, seed) -> NoiseScatter (a process's memo)
+_NOISE_MC_KEEP = 2  # the memo keeps the latest few (a study's flights each have their own)
 
 
-def _imu_noise_cov(recipe: MslRecipe, mean: np.ndarray, samples: int, seed: int) -> np.ndarray:
-    """Σ_ε (3, 3) [m²] of the landing noise term: the nominal ``mean`` reconstructed from the
-    flight plus ``samples`` realisations of MSL's IMU noise law (problems.imu_noise)."""
+def imu_noise_scatter(recipe: MslRecipe, mean: np.ndarray, samples: int, seed: int):
+    """The noise-only Monte Carlo of the landing noise term (problems.imu_noise.NoiseScatter):
+    the nominal ``mean`` reconstructed from the flight plus ``samples`` realisations of MSL's IMU
+    noise law, memoised per process."""
     import logging
     import time
 
     from instar_dask.inputs.msl import ImuNoiseLaw
-    from instar_dask.problems.imu_noise import landing_scatter, noise_covariance
+    from instar_dask.problems.imu_noise import noise_scatter
 
+    mean = np.asarray(mean, float)
     key = (recipe.flight_digest, recipe.start_time, recipe.end_time, recipe.coarse_factor, recipe.coast_window,
-           recipe.coefficients, mean.tobytes(), samples, seed)
-    if key not in _NOISE_COV:
+           recipe.coefficients, recipe.output_cadence_s, mean.tobytes(), samples, seed)
+    if key not in _NOISE_MC:
         t0 = time.perf_counter()
         sim = recipe.build()
-        law = ImuNoiseLaw.msl(float(sim.record.dt))
-        cov = noise_covariance(landing_scatter(sim, mean, law, samples, seed))
-        _NOISE_COV[key] = cov
+        scatter = noise_scatter(sim, mean, ImuNoiseLaw.msl(float(sim.record.dt)), samples, seed)
+        while len(_NOISE_MC) >= _NOISE_MC_KEEP:
+            _NOISE_MC.pop(next(iter(_NOISE_MC)))
+        _NOISE_MC[key] = scatter
         logging.getLogger("instar_dask").info(
             "landing noise term: %d IMU-noise realisations of the nominal land with an rms scatter of %.1f m "
-            "(%.1f s)", samples, math.sqrt(np.trace(cov)), time.perf_counter() - t0)
-    return _NOISE_COV[key].copy()
+            "(%.1f s)", samples, math.sqrt(np.trace(scatter.covariance)), time.perf_counter() - t0)
+    return _NOISE_MC[key]
+
+
+def _imu_noise_cov(recipe: MslRecipe, mean: np.ndarray, samples: int, seed: int) -> np.ndarray:
+    """Σ_ε (3, 3) [m²] of the landing noise term (:func:`imu_noise_scatter`)."""
+    return imu_noise_scatter(recipe, mean, samples, seed).covariance
 
 
 def _inputs(lc, flight_path, aerodb_path):

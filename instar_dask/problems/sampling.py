@@ -172,6 +172,17 @@ def landing_noise_normals(seed: int, iteration: int, cases) -> np.ndarray:
     return out
 
 
+def noise_state_normals(seed: int, iteration: int, cases, m: int) -> np.ndarray:
+    """The standard normals (n, m) of the cases' residual draws of quantities conditioned on
+    their landing-noise draw (problems.imu_noise.condition_on_noise): each case's own stream
+    (spawn key 4)."""
+    cases = np.asarray(cases, dtype=np.int64).ravel()
+    out = np.empty((cases.size, m))
+    for k, c in enumerate(cases):
+        out[k] = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(iteration, int(c), 4))).standard_normal(m)
+    return out
+
+
 def fads_noise_rng(seed: int, iteration: int, case: int) -> np.random.Generator:
     """The stream of one case's MEADS pressure-noise draw in the FADS Monte Carlo (its own
     spawn key, so switching the draw on changes no other number of the case)."""
