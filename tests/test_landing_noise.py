@@ -281,3 +281,44 @@ def test_smc_with_the_noise_term_recovers_the_exact_posterior_of_the_noisy_model
     y_err = toy.H @ (m - m_ex)
     y_cov = toy.H @ c_ex @ toy.H.T
     assert float(y_err @ np.linalg.solve(y_cov, y_err)) < 0.25 ** 2 * 3, y_err
+
+
+def test_the_weighted_posteriors_profiles_carry_each_cases_noise_draw(synth_flight_path, tmp_path):
+    """smc with the term on the smoke problem: the posterior's profiles are conditioned on each
+    case's own draw. Exact at the landing time, where δ = ε: a case's conditioned position
+    lands on the very point it was scored at (its landing point plus its draw, to 1e-4 m),
+    and the stored bands are those of the conditioned profiles."""
+    from instar_dask.config import load_config
+    from instar_dask.engine.plan import Plan
+    from instar_dask.stats.bands import bands
+    from instar_dask.store import RunStore, open_run
+
+    smc = "[smc]\nfirst_cases = 128\ncases = 64\ntarget_ess = 100\nmax_total_cases = 3000\n"
+    cfg, out = write_smoke_config(tmp_path, synth_flight_path, policy="smc", extra=smc)
+    cfg.write_text(cfg.read_text().replace("[downselect]\n", '[downselect]\nlanding_noise = "imu"\n'
+                                                             "landing_noise_samples = 8\n"))
+    res = run_cli(cfg, "--workers", "2")
+    assert res.returncode == 0, res.stderr
+    problem = Plan.from_config(load_config(cfg)).problem
+    run, store = open_run(out), RunStore(out)
+    post = run["posterior"]
+    keep = post["has_profiles"].values == 1
+    its, cases, w = post["iteration"].values[keep], post["case"].values[keep], post["weight"].values[keep]
+    times = run[f"iteration_{int(its[0]):03d}/profiles"]["time"].values
+    qs = ["r_x", "r_y", "r_z", "altitude"]
+    raw = [store.read_profiles(int(k), cases[its == k], qs) for k in np.unique(its)]
+    raw = {q: np.concatenate([p[q] for p in raw]) for q in qs}
+    got = problem.profile_conditioning(7, its, cases, times)(raw)
+    sim = problem.recipe().build()
+    end = np.stack([got[q][:, -1] for q in ("r_x", "r_y", "r_z")], axis=1)
+    assert times[-1] == pytest.approx(problem.constraint.time_s)
+    scored = []
+    for k in np.unique(its):
+        c = store.read_cases(int(k), ["landing_residual"])
+        z = landing_noise_normals(7, int(k), cases[its == k])
+        scored.append(c["landing_residual"][cases[its == k]] + z @ problem.constraint.noise_chol.T)
+    np.testing.assert_allclose(sim.landing_mcmf(end) - problem.constraint.site_mcmf_m, np.concatenate(scored),
+                               atol=1e-4)
+    assert not np.allclose(got["r_x"][:, -1], raw["r_x"][:, -1], atol=1.0)
+    stored = run["posterior/summary"]
+    np.testing.assert_allclose(stored["altitude"].values, bands(got["altitude"], w), rtol=1e-12, atol=1e-9)

@@ -9,7 +9,9 @@ importance weights pi L / q_k normalised within it and scaled by its share ESS_k
 * ``posterior/summary`` and ``posterior/summary_altitude``: weighted bands of every stored
   profile quantity against time and altitude, over the pooled cases whose profiles are stored
   (every case with a positive weight in uniform mode; in gaussian mode the cases within
-  4.5 sigma, the weight beyond is recorded as ``truncated_weight``);
+  4.5 sigma, the weight beyond is recorded as ``truncated_weight``); with the landing noise
+  term the navigation profiles are first conditioned on each case's own noise draw
+  (Problem.profile_conditioning; problems.imu_noise.ProfileConditioning);
 * ``posterior/truth_comparison`` when the problem knows its truth.
 """
 
@@ -93,10 +95,13 @@ def write_posterior(store, plan, rounds, *, read_store=None) -> None:
     names = list(prof.data_vars)
     units = {q: prof[q].attrs.get("units", "") for q in names}
     its, cases = pool["iteration"][idx], pool["case"][idx]
+    order = np.concatenate([np.flatnonzero(its == k) for k in np.unique(its)])  # the order read() returns
+    condition = plan.problem.profile_conditioning(plan.lc.config.seed, its[order], cases[order], prof["time"].values)
 
     def read(qs):
         parts = [src.read_profiles(int(k), cases[its == k], qs) for k in np.unique(its)]
-        return {q: np.concatenate([p[q] for p in parts]) for q in qs}
+        out = {q: np.concatenate([p[q] for p in parts]) for q in qs}
+        return out if condition is None else condition(out)
 
     summ, summ_h = bands.summarise(read, names, prof["time"].values, units, weights=w[idx])
     store.write_dataset(summ, "posterior/summary")

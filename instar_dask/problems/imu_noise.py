@@ -60,6 +60,44 @@ class NoiseScatter:
         return regression(self.at(t, quantities), self.points)
 
 
+    def profile_law(self) -> tuple[np.ndarray, np.ndarray]:
+        """(gain (T, Q, 3), residuals (S, T, Q)): the regression of every profile value on the
+        landing points, and each realisation's residual about it (a time-correlated draw of
+        the part of δ(t) that ε does not explain)."""
+        y = self.points - self.points.mean(axis=0)
+        S, T, Q = self.profiles.shape
+        x = (self.profiles - self.profiles.mean(axis=0)).reshape(S, T * Q)
+        gain = (x.T @ y) @ np.linalg.pinv(y.T @ y, hermitian=True)  # (T Q, 3)
+        return gain.reshape(T, Q, 3), (x - y @ gain.T).reshape(S, T, Q)
+
+
+@dataclasses.dataclass(frozen=True)
+class ProfileConditioning:
+    """Profiles of given cases conditioned on their own landing-noise draws: each quantity's
+    value at each time + gain ε_case + the residual of the case's own realisation (a residual
+    bootstrap: the profiles stay smooth in time). Call it on {q: (n, T)}; quantities the
+    Monte Carlo does not have pass unchanged."""
+
+    quantities: tuple[str, ...]
+    gain: np.ndarray  # (T, Q, 3)
+    residuals: np.ndarray  # (S, T, Q)
+    eps: np.ndarray  # (n, 3) the cases' draws as scored [m]
+    pick: np.ndarray  # (n,) each case's residual realisation
+
+    def __call__(self, profiles: dict) -> dict:
+        out = dict(profiles)
+        for q, x in profiles.items():
+            if q not in self.quantities:
+                continue
+            j = self.quantities.index(q)
+            y = np.array(x, dtype=float, copy=True)
+            for k in range(3):  # elementwise: a case's values do not depend on the others
+                y += self.eps[:, k:k + 1] * self.gain[None, :, j, k]
+            y += self.residuals[self.pick, :, j]
+            out[q] = y
+        return out
+
+
 def regression(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(B (m, 3), R (m, m)) of the sample regression of x (S, m) on y (S, 3) about their means:
     B = C_xy C_yy⁺ and R = C_xx − B C_yx (C the sample covariances; ⁺ the pseudo-inverse, so a
@@ -123,5 +161,5 @@ def noise_covariance(points: np.ndarray) -> np.ndarray:
     return np.cov(np.asarray(points, dtype=float), rowvar=False)
 
 
-__all__ = ["ImuNoiseLaw", "NoiseScatter", "noise_scatter", "landing_scatter", "noise_covariance", "regression",
+__all__ = ["ImuNoiseLaw", "NoiseScatter", "ProfileConditioning", "noise_scatter", "landing_scatter", "noise_covariance", "regression",
            "condition_on_noise", "NOISE_MC_KEY"]

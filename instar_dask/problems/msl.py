@@ -330,6 +330,29 @@ class MslStrapdown(Problem):
             raise ValueError('this problem has no landing noise term ([downselect] landing_noise = "none")')
         return imu_noise_scatter(self.settings, *self.landing_noise_mc)
 
+    def profile_conditioning(self, seed, iterations, cases, times):
+        """With the landing noise term: the cases' navigation profiles conditioned on their own
+        noise draws (problems.imu_noise.ProfileConditioning); the atmosphere's pass unchanged."""
+        if not self.landing_noise_mc:
+            return None
+        from instar_dask.problems.imu_noise import ProfileConditioning
+        from instar_dask.problems.sampling import landing_noise_normals, noise_residual_picks
+
+        scatter = self.landing_noise_scatter()
+        gain, resid = scatter.profile_law()
+        times = np.asarray(times, float)
+        if not np.array_equal(times, scatter.times):
+            gain, resid = _on_times(gain, scatter.times, times, 0), _on_times(resid, scatter.times, times, 1)
+        L = self.constraint.noise_chol
+        its, cases = np.asarray(iterations, np.int64), np.asarray(cases, np.int64)
+        eps, pick = np.empty((cases.size, 3)), np.empty(cases.size, dtype=np.int64)
+        for k in np.unique(its):
+            sel = its == k
+            z = landing_noise_normals(seed, int(k), cases[sel])
+            eps[sel] = np.stack([L[i, 0] * z[:, 0] + L[i, 1] * z[:, 1] + L[i, 2] * z[:, 2] for i in range(3)], axis=1)
+            pick[sel] = noise_residual_picks(seed, int(k), cases[sel], resid.shape[0])
+        return ProfileConditioning(scatter.quantities, gain, resid, eps, pick)
+
     @classmethod
     def warm_up(cls, lc, flight_path: Path | None = None) -> None:
         """The kernels of a run of ``lc`` on a stand-in flight (inputs.standin; or on
@@ -414,6 +437,16 @@ def imu_noise_scatter(recipe: MslRecipe, mean: np.ndarray, samples: int, seed: i
 def _imu_noise_cov(recipe: MslRecipe, mean: np.ndarray, samples: int, seed: int) -> np.ndarray:
     """Σ_ε (3, 3) [m²] of the landing noise term (:func:`imu_noise_scatter`)."""
     return imu_noise_scatter(recipe, mean, samples, seed).covariance
+
+
+def _on_times(a: np.ndarray, src: np.ndarray, dst: np.ndarray, axis: int) -> np.ndarray:
+    """``a`` sampled at times ``src`` along ``axis``, linearly interpolated to times ``dst``."""
+    i = np.clip(np.searchsorted(src, dst, side="right") - 1, 0, src.size - 2)
+    w = np.clip((dst - src[i]) / (src[i + 1] - src[i]), 0.0, 1.0)
+    shape = [1] * a.ndim
+    shape[axis] = dst.size
+    w = w.reshape(shape)
+    return np.take(a, i, axis=axis) * (1.0 - w) + np.take(a, i + 1, axis=axis) * w
 
 
 def _inputs(lc, flight_path, aerodb_path):

@@ -211,6 +211,12 @@ class Problem(ABC):
         """A Dataset comparing the summaries with the truth, or None."""
         return None
 
+    def profile_conditioning(self, seed: int, iterations: np.ndarray, cases: np.ndarray, times: np.ndarray):
+        """A function {q: (n, T)} -> {q: (n, T)} giving the profiles of the cases (iterations[i],
+        cases[i]) at ``times`` as the posterior's (e.g. conditioned on each case's own noise draw),
+        or None when the reconstructed profiles are the posterior's."""
+        return None
+
 
 def build_problem(lc, **paths: Path) -> Problem:
     """The problem a loaded config names (``[problem] kind``), with its inputs checked;

@@ -183,6 +183,14 @@ def noise_state_normals(seed: int, iteration: int, cases, m: int) -> np.ndarray:
     return out
 
 
+def noise_residual_picks(seed: int, iteration: int, cases, realisations: int) -> np.ndarray:
+    """Each case's residual realisation (n,) in [0, realisations) for its profiles conditioned on
+    its landing-noise draw (problems.imu_noise.ProfileConditioning): its own stream (spawn key 5)."""
+    cases = np.asarray(cases, dtype=np.int64).ravel()
+    return np.array([np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(iteration, int(c), 5)))
+                     .integers(realisations) for c in cases], dtype=np.int64)
+
+
 def fads_noise_rng(seed: int, iteration: int, case: int) -> np.random.Generator:
     """The stream of one case's MEADS pressure-noise draw in the FADS Monte Carlo (its own
     spawn key, so switching the draw on changes no other number of the case)."""
