@@ -218,6 +218,20 @@ def test_a_run_with_the_noise_term_records_it_and_replays_a_case(synth_flight_pa
     shown = CliRunner().invoke(main, ["inspect", str(out)]).output
     rms = math.sqrt(np.trace(cov))
     assert f"constraint: landing site, uniform in the sphere R = 2500 m; IMU-noise term: rms {rms:.1f} m" in shown
+    # the iteration's bands are those of its valid cases conditioned on their own draws
+    from instar_dask.config import load_config
+    from instar_dask.engine.plan import Plan
+    from instar_dask.stats.bands import bands
+    from instar_dask.store import RunStore
+
+    idx = np.flatnonzero(c["valid"].values == 1)
+    raw = RunStore(out).read_profiles(0, idx, ["altitude"])
+    problem = Plan.from_config(load_config(cfg)).problem
+    times = run["iteration_000/profiles"]["time"].values
+    got = problem.profile_conditioning(7, np.zeros(idx.size, int), idx, times)(raw)["altitude"]
+    summary = run["iteration_000/summary"]["altitude"].values
+    np.testing.assert_allclose(summary, bands(got), rtol=1e-12, atol=1e-9)
+    assert not np.allclose(summary, bands(raw["altitude"]), rtol=1e-6)
 
 
 def test_the_term_needs_a_landing_site(tmp_path, synth_flight_path):

@@ -222,7 +222,9 @@ def summaries(store: RunStore, plan: Plan, k: int, *, weights=None, read_store: 
               pending=None) -> int:
     """Bands over the valid cases against time and altitude (and the truth comparison) of
     iteration k, read from ``read_store`` (default ``store``), weighted by ``weights``
-    (n_case,) if given (an smc generation); returns the valid count."""
+    (n_case,) if given (an smc generation); returns the valid count. With the landing noise
+    term the profiles are first conditioned on each case's own draw
+    (Problem.profile_conditioning)."""
     from instar_dask.stats import bands
 
     src = read_store or store
@@ -237,7 +239,13 @@ def summaries(store: RunStore, plan: Plan, k: int, *, weights=None, read_store: 
     names = list(prof.data_vars)
     units = {q: prof[q].attrs.get("units", "") for q in names}
     grid = getattr(plan.problem, "altitude_grid_m", None)
-    summ, summ_h = bands.summarise(lambda qs: src.read_profiles(k, idx, qs), names, prof["time"].values, units,
+    condition = plan.problem.profile_conditioning(plan.lc.config.seed, np.full(idx.size, k), idx, prof["time"].values)
+
+    def read(qs):
+        out = src.read_profiles(k, idx, qs)
+        return out if condition is None else condition(out)
+
+    summ, summ_h = bands.summarise(read, names, prof["time"].values, units,
                                    bands.ALTITUDE_GRID_M if grid is None else grid,
                                    weights=None if weights is None else np.asarray(weights)[idx])
     summ["time"].attrs.update(prof["time"].attrs)
