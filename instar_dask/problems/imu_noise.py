@@ -19,7 +19,9 @@ the model the truth of such a quantity x is x(θ) + δ, and the Monte Carlo give
 jointly: with δ | ε ~ N(B ε, R) (the linear-Gaussian regression of the realisations,
 :meth:`NoiseScatter.conditional`), a case's x(θ) + B ε_case + R^½ w (w its own normals,
 :func:`condition_on_noise`) is a draw of x from that posterior. Without it the weighted sample's
-derived quantities carry the spread of θ that only ε explains (too wide).
+derived quantities carry the spread of θ that only ε explains (too wide). A run's bands do the
+same at every output time (:class:`ProfileConditioning`, with the residual of one realisation
+instead of a Gaussian draw, so that a profile stays smooth in time).
 """
 
 from __future__ import annotations
@@ -58,7 +60,6 @@ class NoiseScatter:
         """(B (m, 3), R (m, m)): the linear-Gaussian law δ | ε ~ N(B ε, R) of the noise's effect δ
         on ``quantities`` at time ``t`` given its effect ε on the landing point (module docstring)."""
         return regression(self.at(t, quantities), self.points)
-
 
     def profile_law(self) -> tuple[np.ndarray, np.ndarray]:
         """(gain (T, Q, 3), residuals (S, T, Q)): the regression of every profile value on the
