@@ -187,6 +187,30 @@ def test_the_noise_effect_at_parachute_deployment_follows_from_its_landing_effec
     assert np.all(np.sqrt(np.diag(R)[:3]) < 0.2 * np.sqrt(np.diag(spread)[:3]))
 
 
+def test_the_study_conditions_each_cases_state_on_its_scored_draw(noise_problem):
+    """engine.calibration.noise_conditioned on 20,000 cases of the seed-1 problem: what it adds
+    to a case's state at parachute deployment is B ε (ε = L z from the case's own stream, the
+    draw its landing point was scored with) plus a residual with covariance R, uncorrelated
+    with ε (within 5 % / 0.05)."""
+    from types import SimpleNamespace
+
+    from instar_dask.engine.calibration import DERIVED, noise_conditioned
+
+    t_pd = float(noise_problem.events["parachute_deployment"])
+    n = 20_000
+    cases = np.arange(n)
+    ids = (np.full(n, 2), cases)
+    base = np.tile(np.arange(6.0), (n, 1))
+    got = noise_conditioned(SimpleNamespace(problem=noise_problem), SimpleNamespace(seed=11), base, ids, t_pd)
+    B, R = noise_problem.landing_noise_scatter().conditional(t_pd, DERIVED)
+    eps = landing_noise_normals(11, 2, cases) @ noise_problem.constraint.noise_chol.T
+    resid = got - base - eps @ B.T
+    np.testing.assert_allclose(np.cov(resid, rowvar=False), R, atol=0.05 * np.abs(R).max())
+    corr = np.corrcoef(np.hstack([resid, eps]), rowvar=False)[:6, 6:]
+    assert np.abs(corr).max() < 0.05
+    assert np.abs(resid.mean(axis=0)).max() < 5 * np.sqrt(np.diag(R).max() / n)
+
+
 def test_a_run_with_the_noise_term_records_it_and_replays_a_case(synth_flight_path, tmp_path):
     """The smoke pipeline with the term: its Σ is in the store's problem description, every
     case is scored at its own draw (the stored distance differs from the plain residual's
