@@ -151,13 +151,12 @@ def noise_conditioned(plan, spec, derived: np.ndarray, ids, t_pd: float) -> np.n
     from instar_dask.problems.sampling import landing_noise_normals, noise_state_normals
 
     B, R = plan.problem.landing_noise_scatter().conditional(t_pd, DERIVED)
-    L = plan.problem.constraint.noise_chol
+    site = plan.problem.constraint
     its, cases = ids
     eps, w = np.empty((cases.size, 3)), np.empty((cases.size, len(DERIVED)))
     for k in np.unique(its):
         sel = its == k
-        z = landing_noise_normals(spec.seed, int(k), cases[sel])
-        eps[sel] = np.stack([L[j, 0] * z[:, 0] + L[j, 1] * z[:, 1] + L[j, 2] * z[:, 2] for j in range(3)], axis=1)  # as scored
+        eps[sel] = site.noise_offsets(landing_noise_normals(spec.seed, int(k), cases[sel]))
         w[sel] = noise_state_normals(spec.seed, int(k), cases[sel], len(DERIVED))
     return condition_on_noise(derived, eps, B, R, w)
 

@@ -57,6 +57,12 @@ class LandingSite:
         out[np.ix_(keep, keep)] = np.linalg.cholesky(c[np.ix_(keep, keep)])
         return out
 
+    def noise_offsets(self, noise_z: np.ndarray) -> np.ndarray:
+        """The cases' noise draws ε = L z (n, 3) [m, site frame] from their normals z (n, 3)
+        (elementwise, no BLAS)."""
+        L, z = self.noise_chol, np.asarray(noise_z, dtype=float)
+        return np.stack([L[i, 0] * z[:, 0] + L[i, 1] * z[:, 1] + L[i, 2] * z[:, 2] for i in range(3)], axis=1)
+
     @property
     def axes(self) -> tuple[str, str, str]:
         return ("east_longitude", "latitude", "radius") if self.frame == "areocentric" else ("y_1", "y_2", "y_3")

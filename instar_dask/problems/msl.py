@@ -343,13 +343,11 @@ class MslStrapdown(Problem):
         times = np.asarray(times, float)
         if not np.array_equal(times, scatter.times):
             gain, resid = _on_times(gain, scatter.times, times, 0), _on_times(resid, scatter.times, times, 1)
-        L = self.constraint.noise_chol
         its, cases = np.asarray(iterations, np.int64), np.asarray(cases, np.int64)
         eps, pick = np.empty((cases.size, 3)), np.empty(cases.size, dtype=np.int64)
         for k in np.unique(its):
             sel = its == k
-            z = landing_noise_normals(seed, int(k), cases[sel])
-            eps[sel] = np.stack([L[i, 0] * z[:, 0] + L[i, 1] * z[:, 1] + L[i, 2] * z[:, 2] for i in range(3)], axis=1)
+            eps[sel] = self.constraint.noise_offsets(landing_noise_normals(seed, int(k), cases[sel]))
             pick[sel] = noise_residual_picks(seed, int(k), cases[sel], resid.shape[0])
         return ProfileConditioning(scatter.quantities, gain, resid, eps, pick)
 
