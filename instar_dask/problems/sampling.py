@@ -18,9 +18,12 @@ import numpy as np
 from instar_dask.errors import CovarianceError
 
 
-def case_rng(seed: int, iteration: int, case: int) -> np.random.Generator:
-    """The random stream of one case: depends only on (seed, iteration, case index)."""
-    return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(iteration, case)))
+def case_rng(seed: int, iteration: int, case: int, stream: int | None = None) -> np.random.Generator:
+    """The random stream of one case: depends only on (seed, iteration, case index); ``stream``
+    (1, 2, ...) gives one of the case's side streams (spawn key (iteration, case, stream)), so
+    switching a stage's draws on changes no other number of the case."""
+    key = (iteration, int(case)) if stream is None else (iteration, int(case), stream)
+    return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=key))
 
 
 @dataclass(frozen=True)
@@ -168,7 +171,7 @@ def landing_noise_normals(seed: int, iteration: int, cases) -> np.ndarray:
     cases = np.asarray(cases, dtype=np.int64).ravel()
     out = np.empty((cases.size, 3))
     for k, c in enumerate(cases):
-        out[k] = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(iteration, int(c), 3))).standard_normal(3)
+        out[k] = case_rng(seed, iteration, c, 3).standard_normal(3)
     return out
 
 
@@ -179,7 +182,7 @@ def noise_state_normals(seed: int, iteration: int, cases, m: int) -> np.ndarray:
     cases = np.asarray(cases, dtype=np.int64).ravel()
     out = np.empty((cases.size, m))
     for k, c in enumerate(cases):
-        out[k] = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(iteration, int(c), 4))).standard_normal(m)
+        out[k] = case_rng(seed, iteration, c, 4).standard_normal(m)
     return out
 
 
@@ -187,14 +190,13 @@ def noise_residual_picks(seed: int, iteration: int, cases, realisations: int) ->
     """Each case's residual realisation (n,) in [0, realisations) for its profiles conditioned on
     its landing-noise draw (problems.imu_noise.ProfileConditioning): its own stream (spawn key 5)."""
     cases = np.asarray(cases, dtype=np.int64).ravel()
-    return np.array([np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(iteration, int(c), 5)))
-                     .integers(realisations) for c in cases], dtype=np.int64)
+    return np.array([case_rng(seed, iteration, c, 5).integers(realisations) for c in cases], dtype=np.int64)
 
 
 def fads_noise_rng(seed: int, iteration: int, case: int) -> np.random.Generator:
     """The stream of one case's MEADS pressure-noise draw in the FADS Monte Carlo (its own
     spawn key, so switching the draw on changes no other number of the case)."""
-    return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(iteration, case, 2)))
+    return case_rng(seed, iteration, case, 2)
 
 
 def perturb_cp_table(cp: np.ndarray, table_seed: int, rel_3sigma: float = 0.02,
