@@ -298,3 +298,37 @@ def test_a_sampled_scatter_states_its_count(report_run):
     assert d.ia.size == 10 < n and np.array_equal(d.ia, again.ia)
     assert f"Shown: 10 of the {n:,} cases" in landing._landing_caption(0, d, True, False)
     assert landing._shown(10, n) == f"(10 of {n:,} shown)" and landing._shown(n, n) == f"({n:,})"
+
+
+def test_png_bytes_round_trip():
+    """The report's PNG writer: lossless (Pillow reads back the same pixels), RGB when opaque,
+    RGBA otherwise, with the figure resolution recorded."""
+    import io
+
+    from PIL import Image
+
+    from instar_dask.analysis.report.draw import png_bytes
+
+    rng = np.random.default_rng(3)
+    rgba = rng.integers(0, 256, (37, 53, 4), dtype=np.uint8)
+    rgba[..., 3] = 255
+    im = Image.open(io.BytesIO(png_bytes(rgba, 100)))
+    assert im.mode == "RGB" and im.size == (53, 37)
+    assert np.array_equal(np.asarray(im), rgba[..., :3])
+    assert im.info["dpi"] == pytest.approx((100, 100), abs=0.01)
+    rgba[5, 7, 3] = 10
+    im = Image.open(io.BytesIO(png_bytes(rgba, 72)))
+    assert im.mode == "RGBA" and np.array_equal(np.asarray(im), rgba)
+
+
+def test_truth_sampled_at_the_report_times_is_the_truth_there():
+    """What the drawing processes receive (the truth at the summary's times) equals the truth
+    at its own rate there, NaN outside its window included."""
+    t = np.linspace(0.0, 100.0, 20_001)
+    y = np.where((t > 3.0) & (t < 90.0), np.sin(t / 7.0) * 1e3, np.nan)
+    full = report_load._Interpolated(t, y)
+    x = np.arange(-2.0, 104.0, 1.0) + 0.25
+    sampled = full.sampled(x)
+    assert sampled.t.size < 110
+    np.testing.assert_array_equal(sampled(x), full(x))
+    assert np.isnan(sampled(x)).sum() == np.isnan(full(x)).sum() > 0

@@ -4,7 +4,6 @@ ellipses at a stated probability."""
 from __future__ import annotations
 
 import numpy as np
-from scipy import stats as sps
 
 from instar_dask.errors import CovarianceError
 from instar_dask.stats.moments import StatisticsError
@@ -15,6 +14,7 @@ def probability_within_k_sigma(n, k):
 
     For n = 1 this is P(|x − μ| ≤ kσ) (3.70–3.71). Broadcasts over ``n`` and ``k``.
     """
+    from scipy import stats as sps  # imported when used: unpickling a result stays light
     return sps.chi2.cdf(np.square(np.asarray(k, dtype=np.float64)), np.asarray(n))
 
 
@@ -28,6 +28,7 @@ def ellipse_radius_for_probability(p, n: int = 2):
 
     In 2-D, p = 0.989 gives r ≈ 3.00 and p = 0.99 gives r ≈ 3.035.
     """
+    from scipy import stats as sps  # imported when used: unpickling a result stays light
     p = np.asarray(p, dtype=np.float64)
     if np.any((p <= 0) | (p >= 1)):
         raise StatisticsError(f"ellipse_radius_for_probability: p must be in (0, 1), got {p}")

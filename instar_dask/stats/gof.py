@@ -7,7 +7,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import stats as sps
 
 from instar_dask.stats.moments import StatisticsError
 
@@ -97,6 +96,7 @@ def _merge_sparse(obs, exp, edges, min_expected):
 
 def _model(x: np.ndarray, model, bounds):
     """(name, params, frozen distribution, fitted parameter count) of a chi2_gof model."""
+    from scipy import stats as sps  # imported when used: unpickling a result stays light
     bad = StatisticsError(f"chi2_gof: model must be 'normal', 'uniform' or a frozen scipy.stats distribution, "
                           f"got {model!r}")
     if hasattr(model, "cdf"):
@@ -160,6 +160,7 @@ def chi2_gof(x, model="normal", *, bounds=None, alpha: float = 0.05, min_expecte
     the test accepts true uniform samples only ≈ 88 % of the time at ``alpha`` = 5 %.
     ``n_fitted=0`` gives a test of size ≈ ``alpha`` (0.947). tests/test_stats.py measures these.
     """
+    from scipy import stats as sps  # imported when used: unpickling a result stays light
     x = np.asarray(x, dtype=np.float64).ravel()
     x = x[np.isfinite(x)]
     n = x.size

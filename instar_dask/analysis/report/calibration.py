@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 from scipy import stats as sps
 
-from instar_dask.analysis.report.draw import _figure, _save
+from instar_dask.analysis.report.draw import _figure, _save, style
 
 SHOWN = ("lsd_1", "lsd_2", "lsd_3", "r_x_pd", "r_y_pd", "r_z_pd", "v_x_pd", "v_y_pd", "v_z_pd")
 
@@ -95,7 +95,8 @@ def write_calibration_report(path, out=None) -> Path:
     new.mkdir(parents=True)
     try:
         s = study_summary(path)
-        figs = [_fig_coverage(s, new), _fig_ranks(s, new)]
+        with style():
+            figs = [_fig_coverage(s, new), _fig_ranks(s, new)]
         (new / "summary.json").write_text(json.dumps(s, indent=1))
         body = [f"<h1>Calibration study {html.escape(path.name)}</h1>", f"<pre>{html.escape(summary_text(s))}</pre>"]
         body += [f'<figure><img src="{f.name}" width="{f.width}" alt="{html.escape(f.title)}"><figcaption><b>'

@@ -4,6 +4,8 @@ helpers that draw on private matplotlib Figures (Agg canvas) and save them as PN
 from __future__ import annotations
 
 import math
+import struct
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -11,8 +13,11 @@ import numpy as np
 
 #: Resolution of every figure [dots per inch]; figure sizes are fixed, so pixel sizes are too.
 DPI = 100
-#: zlib level of the PNGs: lossless like the default 6, a third faster, files about 7 % larger.
+#: zlib level of the PNGs (lossless at every level; 1 is the fastest).
 PNG_COMPRESS_LEVEL = 1
+#: rcParams of every figure (:func:`style`): titles at a fixed height above their panel
+#: (matplotlib otherwise measures every tick label of a panel's row again to place each title).
+STYLE = {"axes.titley": 1.0}
 
 STATS = ("p0.135", "p16", "p50", "p84", "p99.865")
 DEG = 180.0 / math.pi
@@ -71,6 +76,13 @@ def _bands(summary, var: str, scale: float = 1.0) -> dict | None:
 # ------------------------------------------------------------------------------------------
 
 
+def style():
+    """The context every figure is drawn in (:data:`STYLE`)."""
+    import matplotlib as mpl
+
+    return mpl.rc_context(STYLE)
+
+
 def _figure(width_in: float, height_in: float):
     """A private Figure on the Agg canvas, laid out by :func:`_fixed_layout` when saved."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -125,10 +137,32 @@ def _fixed_layout(fig) -> None:
 
 def _save(fig, out_dir: Path, name: str, title: str, caption: str) -> _Figure:
     _fixed_layout(fig)
-    w, h = fig.get_size_inches()
-    fig.savefig(out_dir / name, dpi=DPI, format="png", metadata={"Software": None},
-                pil_kwargs={"compress_level": PNG_COMPRESS_LEVEL})
-    return _Figure(name, title, caption, int(round(w * DPI)), int(round(h * DPI)))
+    fig.canvas.draw()
+    rgba = np.asarray(fig.canvas.buffer_rgba())
+    (out_dir / name).write_bytes(png_bytes(rgba, DPI))
+    return _Figure(name, title, caption, rgba.shape[1], rgba.shape[0])
+
+
+def png_bytes(rgba: np.ndarray, dpi: float, level: int = PNG_COMPRESS_LEVEL) -> bytes:
+    """A PNG of the image ``rgba`` (height, width, 4) uint8: 8-bit RGB when it is opaque, else
+    RGBA; scanlines unfiltered, zlib ``level``; the resolution ``dpi`` in a pHYs chunk.
+
+    Written here rather than by Pillow, whose encoder tries every scanline filter on every row:
+    plots (flat colours) compress as well unfiltered, in about half the time (25 vs 55-80 ms
+    for a report figure) and into smaller files."""
+    h, w, _ = rgba.shape
+    img = rgba[..., :3] if bool(np.all(rgba[..., 3] == 255)) else rgba
+    raw = np.zeros((h, 1 + w * img.shape[2]), np.uint8)  # each scanline: filter type 0, then its pixels
+    raw[:, 1:] = img.reshape(h, -1)
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+    ppm = round(dpi / 0.0254)
+    return (b"\x89PNG\r\n\x1a\n"
+            + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2 if img.shape[2] == 3 else 6, 0, 0, 0))
+            + chunk(b"pHYs", struct.pack(">IIB", ppm, ppm, 1))
+            + chunk(b"IDAT", zlib.compress(raw.tobytes(), level)) + chunk(b"IEND", b""))
 
 
 def _event_lines(ax, events: dict, label: bool) -> None:

@@ -6,7 +6,7 @@ from __future__ import annotations
 import json
 import math
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -82,6 +82,21 @@ class _Interpolated:
         if not self.t.size:
             return np.full(x.shape, np.nan)
         return np.where((x >= self.t[0]) & (x <= self.t[-1]), np.interp(x, self.t, self.y), np.nan)
+
+    def sampled(self, x) -> _Interpolated:
+        """The same function known only at the times ``x``: equal to this one there (linear
+        interpolation returns a sample's own value at its time), and a few kB to pickle where
+        the truth at its own rate is megabytes."""
+        x = np.asarray(x, dtype=float)
+        return _Interpolated(x, self(x))
+
+
+def truth_at(run: _Run, t) -> _Run:
+    """The run with its truth profiles kept at the times ``t`` [s] only (the drawing processes
+    evaluate them at the reported times, nowhere else)."""
+    if not run.truth_profiles:
+        return run
+    return replace(run, truth_profiles={k: f.sampled(t) for k, f in run.truth_profiles.items()})
 
 
 READ_GROUPS = ("cases", "dispersion")

@@ -8,6 +8,8 @@ import os
 import uuid
 from pathlib import Path
 
+import numpy as np
+
 from instar_dask.analysis.report.atmosphere import (
     _fig_atmosphere_altitude,
     _fig_atmosphere_time,
@@ -34,7 +36,7 @@ from instar_dask.analysis.report.histograms import (
     _gof_cells,
 )
 from instar_dask.analysis.report.landing import MAX_SCATTER_POINTS, _fig_landing
-from instar_dask.analysis.report.load import POSTERIOR, _load, _of, _Run, _shown, _summary
+from instar_dask.analysis.report.load import POSTERIOR, _load, _of, _Run, _shown, _summary, truth_at
 from instar_dask.analysis.report.posterior import _fig_generations, _posterior_section
 from instar_dask.analysis.report.render import render, workers_for
 from instar_dask.analysis.report.render import start as start_workers
@@ -215,6 +217,8 @@ def _fads_figures(run: _Run, summ, out: Path):
 def _write_report(run: _Run, out: Path, max_scatter_points: int, workers: int = 1) -> None:
     shown = _shown(run, run.iterations[-1])  # the weighted posterior of an smc run, else the last iteration
     summ = _summary(run, shown)
+    if summ is not None:  # the figures read the truth at the summary's times: pickle only those
+        run = truth_at(run, np.asarray(summ["time"].values, float))
     est_rows = _estimate_table(run, shown)
     drawn = render(run, _figure_jobs(run, shown, summ, est_rows, out, max_scatter_points), workers)
     sections: list[_Section] = []

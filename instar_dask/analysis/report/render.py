@@ -24,9 +24,10 @@ import time
 #: At most this many drawing processes (the report has about 16 figures of 0.3–1 s each).
 MAX_WORKERS = 2
 #: Modules the fork server imports once, so that a forked worker starts drawing at once.
-#: (xarray's Zarr backend: the pickled run is unpickled into its store references.)
+#: (xarray's Zarr backend and zarr: the pickled run is unpickled into its store references,
+#: which a worker would otherwise import while the next worker waits to be started.)
 PRELOAD = ("matplotlib.figure", "matplotlib.backends.backend_agg", "scipy.stats", "xarray.backends.zarr",
-           "instar_dask.cli", "instar_dask.analysis.report.page")
+           "zarr", "instar_dask.cli", "instar_dask.analysis.report.page")
 
 _RUN = None  # the run a worker draws from (set by _init)
 log = logging.getLogger("instar_dask")
@@ -89,7 +90,10 @@ def _init(run) -> None:
 
 
 def _call(fn, args):
-    return fn(_RUN, *args)
+    from instar_dask.analysis.report.draw import style
+
+    with style():
+        return fn(_RUN, *args)
 
 
 def render(run, jobs: dict, workers: int) -> dict:
@@ -97,7 +101,10 @@ def render(run, jobs: dict, workers: int) -> dict:
     the jobs are submitted in the order given (put the longest first)."""
     if workers <= 1 or len(jobs) <= 1:
         log.info("report: drawing %d figure jobs in this process", len(jobs))
-        return {key: fn(run, *args) for key, (fn, args) in jobs.items()}
+        from instar_dask.analysis.report.draw import style
+
+        with style():
+            return {key: fn(run, *args) for key, (fn, args) in jobs.items()}
     log.info("report: drawing %d figure jobs in %d worker processes", len(jobs), min(workers, len(jobs)))
     from concurrent.futures import ProcessPoolExecutor
 
