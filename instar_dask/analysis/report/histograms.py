@@ -43,7 +43,7 @@ def _hist_panel(ax, x, title, unit, models, gof_rows, quantity, weights=None):
         _weighted_panel(ax, x, np.asarray(weights, float)[ok], title, unit, models, gof_rows, quantity, kish_ess)
         return
     edges, _, kbins = scott_bins(x)
-    ax.hist(x, bins=edges, color="C0", alpha=0.55, edgecolor="white", lw=0.5)
+    _bars(ax, np.histogram(x, bins=edges)[0], edges)
     width = float(edges[1] - edges[0]) if edges.size > 1 else 1.0
     lines = [title]
     for label, model, kw, style in models:
@@ -78,7 +78,7 @@ def _weighted_panel(ax, x, w, title, unit, models, gof_rows, quantity, kish_ess)
     width = 3.5 * sd * ess ** (-1.0 / 3.0) if sd > 0 else 1.0
     k = int(np.clip(np.ceil((x.max() - x.min()) / width), 1, 200))
     edges = np.linspace(x.min(), x.max(), k + 1)
-    ax.hist(x, bins=edges, weights=w * ess, color="C0", alpha=0.55, edgecolor="white", lw=0.5)
+    _bars(ax, np.histogram(x, bins=edges, weights=w * ess)[0], edges)
     width = float(edges[1] - edges[0])
     lines = [title, f"weighted: ESS {ess:,.0f} of {x.size:,} cases"]
     for label, model, kw, style in models:
@@ -100,6 +100,21 @@ def _weighted_panel(ax, x, w, title, unit, models, gof_rows, quantity, kish_ess)
     ax.set_xlabel(unit, fontsize=8)
     ax.tick_params(labelsize=7)
     ax.set_ylabel("effective cases", fontsize=8)
+
+
+def _bars(ax, counts, edges) -> None:
+    """A histogram's bars as one collection (what ``ax.hist`` draws as one patch per bin, at a
+    fraction of the cost: each patch updates the data limits on its own)."""
+    from matplotlib.collections import PolyCollection
+
+    lo, hi = edges[:-1], edges[1:]
+    z = np.zeros_like(lo, dtype=float)
+    c = np.asarray(counts, float)
+    verts = np.stack([np.column_stack(v) for v in ((lo, z), (lo, c), (hi, c), (hi, z))], axis=1)
+    bars = PolyCollection(verts, facecolors="C0", edgecolors="white", linewidths=0.5, alpha=0.55)
+    bars.sticky_edges.y.append(0.0)
+    ax.add_collection(bars, autolim=True)
+    ax.autoscale_view()
 
 
 def _dist_of(model, g, kw):
