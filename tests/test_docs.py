@@ -1,4 +1,5 @@
-"""The README stays true: its test command is CI's, its two tables are the registries'."""
+"""The README stays true: its test command is CI's, its schema and store tables are the registries', its
+calibration table is the published studies'."""
 
 from pathlib import Path
 
@@ -22,3 +23,9 @@ def test_readme_schema_table_is_current():
 
 def test_readme_run_store_table_is_current():
     assert registry.markdown_table() in (ROOT / "README.md").read_text()
+
+
+def test_readme_calibration_table_is_the_published_studies():
+    from instar_dask.analysis import calibration
+
+    assert calibration.markdown_table(ROOT / "data" / "calibration") in (ROOT / "README.md").read_text()

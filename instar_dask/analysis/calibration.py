@@ -102,3 +102,54 @@ def _row(q: str, r: dict) -> str:
     p = r["rank_p_holm"]
     return (f"{q:>12} " + " ".join(cells) + f" {r['mean_z2']:>7.2f}{_flag(r['mean_z2'], r['z2_band']):2}"
             f" {r['rank_p']:>8.3g}{' *' if np.isfinite(p) and p < 0.01 else ''}")
+
+
+#: The README's table of the published studies: (row label, study under data/calibration, policy, condition).
+README_ROWS = (
+    ("smc, noise-free", "msl_calibration", "smc", "noise_free"),
+    ("smc, noisy", "msl_calibration", "smc", "noisy"),
+    ("smc + IMU-noise term, noisy", "msl_calibration_noise", "smc", "noisy"),
+    ("smc + IMU-noise term, conditioned state, noisy", "msl_calibration_noise_state", "smc", "noisy"),
+    ("instar, noise-free", "msl_calibration", "instar", "noise_free"),
+    ("instar, noisy", "msl_calibration", "instar", "noisy"),
+)
+#: The quantities of the table: the landing-sensitive directions and the state at parachute deploy.
+LSD = ("lsd_1", "lsd_2", "lsd_3")
+DEPLOY = ("r_x_pd", "r_y_pd", "r_z_pd", "v_x_pd", "v_y_pd", "v_z_pd")
+
+
+def markdown_table(root, rows=README_ROWS) -> str:
+    """The README's calibration table from the studies under ``root`` (``*``: outside the band
+    under calibration; the bands given are lsd_1's, i.e. of the flights that finished)."""
+    from pathlib import Path
+
+    summaries = {name: study_summary(Path(root) / name) for name in {r[1] for r in rows}}
+    lines = ["| policy, flights | flights (stopped) | 68 % coverage, lsd_1 / 2 / 3 | 95 % coverage, lsd_1 / 2 / 3 "
+             "| mean z², lsd_1 / 2 / 3 | state at parachute deploy (6): 68 % / 95 % / mean z² | rank tests "
+             "rejected (1 %, Holm; of 9) | cases per flight | 95 % bands under calibration (68 % / 95 % / z²) |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for label, name, policy, cond in rows:
+        r = summaries[name]["policies"][policy][cond]
+        pq = r["per_quantity"]
+        lsd = [" / ".join(_cell(pq[q], lv) for q in LSD) for lv in ("0.68", "0.95", "z2")]
+        outside = sum(bool(_cell(pq[q], lv).endswith("*")) for q in DEPLOY for lv in ("0.68", "0.95", "z2"))
+        deploy = " / ".join(_span([_value(pq[q], lv) for q in DEPLOY]) for lv in ("0.68", "0.95", "z2"))
+        rejected = sum(pq[q]["rank_p_holm"] < 0.01 for q in LSD + DEPLOY)
+        b = pq["lsd_1"]
+        bands = " / ".join(f"[{lo:.2f}, {hi:.2f}]" for lo, hi in (b["band"]["0.68"], b["band"]["0.95"], b["z2_band"]))
+        lines.append(f"| {label} | {r['flights_recorded']} ({r['flights_stopped']} stopped) | {' | '.join(lsd)} | "
+                     f"{deploy} ({outside} outside) | {rejected} | {r['mean_cases']:,.0f} | {bands} |")
+    return "\n".join(lines)
+
+
+def _value(r: dict, lv: str) -> float:
+    return r["mean_z2"] if lv == "z2" else r["coverage"][lv]
+
+
+def _cell(r: dict, lv: str) -> str:
+    band = r["z2_band"] if lv == "z2" else r["band"][lv]
+    return f"{_value(r, lv):.2f}" + _flag(_value(r, lv), band).strip()
+
+
+def _span(values) -> str:
+    return f"{min(values):.2f}-{max(values):.2f}"
