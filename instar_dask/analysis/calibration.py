@@ -12,6 +12,10 @@ from instar_dask.store.study import STATUS_OK, STATUS_STOPPED, open_study
 
 #: Quantity groups the summary reports one by one (the parameters are summarised as a group).
 KEY_GROUPS = ("lsd_", "_pd")
+#: The quantities read one by one (tables, report figures): the landing-sensitive directions and
+#: the state at parachute deployment.
+LSD = ("lsd_1", "lsd_2", "lsd_3")
+DEPLOY = ("r_x_pd", "r_y_pd", "r_z_pd", "v_x_pd", "v_y_pd", "v_z_pd")
 
 
 def study_summary(path) -> dict:
@@ -113,9 +117,6 @@ README_ROWS = (
     ("instar, noise-free", "msl_calibration", "instar", "noise_free"),
     ("instar, noisy", "msl_calibration", "instar", "noisy"),
 )
-#: The quantities of the table: the landing-sensitive directions and the state at parachute deploy.
-LSD = ("lsd_1", "lsd_2", "lsd_3")
-DEPLOY = ("r_x_pd", "r_y_pd", "r_z_pd", "v_x_pd", "v_y_pd", "v_z_pd")
 
 
 def markdown_table(root, rows=README_ROWS) -> str:

@@ -13,9 +13,10 @@ from pathlib import Path
 import numpy as np
 from scipy import stats as sps
 
+from instar_dask.analysis.calibration import DEPLOY, LSD
 from instar_dask.analysis.report.draw import _figure, _save, style
 
-SHOWN = ("lsd_1", "lsd_2", "lsd_3", "r_x_pd", "r_y_pd", "r_z_pd", "v_x_pd", "v_y_pd", "v_z_pd")
+SHOWN = LSD + DEPLOY
 
 
 def _combos(s: dict):

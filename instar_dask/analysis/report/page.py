@@ -8,8 +8,6 @@ import os
 import uuid
 from pathlib import Path
 
-import numpy as np
-
 from instar_dask.analysis.report.atmosphere import (
     _fig_atmosphere_altitude,
     _fig_atmosphere_time,
@@ -218,7 +216,7 @@ def _write_report(run: _Run, out: Path, max_scatter_points: int, workers: int = 
     shown = _shown(run, run.iterations[-1])  # the weighted posterior of an smc run, else the last iteration
     summ = _summary(run, shown)
     if summ is not None:  # the figures read the truth at the summary's times: pickle only those
-        run = truth_at(run, np.asarray(summ["time"].values, float))
+        run = truth_at(run, summ["time"].values)
     est_rows = _estimate_table(run, shown)
     drawn = render(run, _figure_jobs(run, shown, summ, est_rows, out, max_scatter_points), workers)
     sections: list[_Section] = []
